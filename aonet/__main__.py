@@ -1,0 +1,5 @@
+import sys
+
+from aonet.cli import main
+
+sys.exit(main())

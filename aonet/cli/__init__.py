@@ -1,0 +1,49 @@
+"""`aonet` command line: discovers one module per command group in this package.
+
+Each module defines `register(subparsers)`, which adds its subcommands and sets `func(args) -> int`.
+Heavy imports (torch, trimesh) happen inside the command functions so `aonet --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="aonet", description="Attention-based Occupancy Networks: single-image 3D reconstruction."
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="show full tracebacks on errors")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{__name__}.{info.name}")
+        if hasattr(module, "register"):
+            module.register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    from aonet.errors import AonetError
+
+    try:
+        return int(args.func(args) or 0)
+    except (AonetError, FileNotFoundError) as exc:
+        if args.verbose:
+            raise
+        print(f"aonet: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("aonet: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,289 @@
+"""Typed configuration: dataclasses per component and named presets composed with "+".
+
+`get_config("paper+attn12")` starts from ONet's defaults, applies the `paper` training preset, then the
+`attn12` model variant. Any field can be overridden with dotted `section.field=value` strings
+(`apply_overrides(cfg, ["train.lr=1e-3", "model.attention_layers=1,2"])`). The resolved config is saved as
+JSON beside the weights and rebuilds the model exactly (`config_from_dict(json.load(...))`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from aonet.errors import AonetError
+
+
+@dataclass
+class ModelConfig:
+    """Architecture of an OccupancyNetwork (ONet image model with optional self-attention)."""
+
+    c_dim: int = 256
+    """Size of the image code c produced by the encoder."""
+    hidden_size: int = 256
+    """Width of the decoder's ResNet blocks."""
+    n_blocks: int = 5
+    """Number of conditional ResNet blocks in the decoder."""
+    decoder_norm: Literal["cbn", "adain"] = "cbn"
+    """`cbn`: conditional batch norm (ONet); `adain`: per-sample instance statistics over the points."""
+    attention_layers: tuple[int, ...] = ()
+    """ResNet layers (subset of 1..4) followed by a SAGAN self-attention block; () = plain ONet."""
+    attention_form: Literal["sagan", "paper"] = "sagan"
+    """`sagan`: value C->C (SAGAN / the authors' code); `paper`: value C->C/k then W_v C/k->C (paper Eq. 3)."""
+    attention_reduction: int = 8
+    """k: query/key (and, for the `paper` form, value) use C/k channels."""
+    encoder_width: int = 64
+    """Channels of ResNet stem/layer1 (64 = torchvision ResNet-18); layers 2-4 double it."""
+    encoder_blocks: tuple[int, int, int, int] = (2, 2, 2, 2)
+    """BasicBlocks per ResNet layer ((2,2,2,2) = ResNet-18)."""
+    pretrained: str | None = None
+    """Encoder initialisation: None (random), a local torchvision ResNet-18 state-dict file, or
+    "imagenet" (torchvision's weights; downloads once if not cached — never used by tests)."""
+
+
+@dataclass
+class DataConfig:
+    """Where the training data is and how samples are drawn from it."""
+
+    root: str = "data/synthetic"
+    """Dataset root in ONet's layout (metadata.yaml, <synset>/<model>/...)."""
+    categories: tuple[str, ...] = ()
+    """Category names or synset ids; () = all categories present."""
+    img_size: int = 224
+    """Input image side in pixels (ONet resizes the 137 px renders to 224)."""
+    n_points: int = 2048
+    """Occupancy points sampled (with replacement) per shape per step."""
+    workers: int = 2
+    """DataLoader worker processes."""
+    train_split: str = "train"
+    val_split: str = "val"
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation, validation and checkpointing."""
+
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    betas: tuple[float, float] = (0.9, 0.999)
+    batch_size: int = 64
+    max_steps: int = 300_000
+    """Stop after this many optimizer steps."""
+    max_time: float = 0.0
+    """Stop after this many seconds of training (0 = no limit)."""
+    validate_every: int = 2000
+    checkpoint_every: int = 1000
+    """Write the resumable `latest` checkpoint every this many steps."""
+    log_every: int = 50
+    select_metric: Literal["iou", "loss"] = "iou"
+    """Which validation metric picks the best checkpoint (`iou`: ONet, `loss`: the paper)."""
+    threshold: float = 0.2
+    """Occupancy probability threshold tau for validation IoU and mesh extraction."""
+    val_batch_size: int = 16
+    val_points: int = 100_000
+    """Points per shape for validation IoU (all of points.npz in ONet)."""
+    seed: int = 0
+    amp: Literal["none", "bf16", "fp16"] = "none"
+    """Autocast precision: bf16 on CPU/CUDA, fp16 (with a grad scaler) on CUDA only."""
+    compile: bool = False
+    """Wrap the model in torch.compile (opt-in)."""
+    device: str = "auto"
+    """"auto" (cuda > mps > cpu), or any torch device string."""
+
+
+@dataclass
+class Config:
+    """A complete experiment: model + data + training."""
+
+    name: str = "onet"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+# --------------------------------------------------------------------------------------------- presets
+
+
+def _onet(cfg: Config) -> None:
+    """ONet's defaults (Mescheder et al. 2019): Adam 1e-4, batch 64, select on val IoU."""
+    cfg.train.lr, cfg.train.weight_decay, cfg.train.select_metric = 1e-4, 0.0, "iou"
+
+
+def _paper(cfg: Config) -> None:
+    """Salvi et al. 2020: Adam 1e-3, weight decay 1e-5, 200k steps, validate every 2k, select on val loss."""
+    cfg.train.lr, cfg.train.weight_decay = 1e-3, 1e-5
+    cfg.train.max_steps, cfg.train.validate_every, cfg.train.select_metric = 200_000, 2000, "loss"
+
+
+def _attention(*layers: int) -> Callable[[Config], None]:
+    def apply(cfg: Config) -> None:
+        cfg.model.attention_layers = tuple(layers)
+
+    apply.__doc__ = f"Self-attention after ResNet layers {', '.join(map(str, layers))}."
+    return apply
+
+
+def _no_attention(cfg: Config) -> None:
+    """No attention (plain ONet encoder)."""
+    cfg.model.attention_layers = ()
+
+
+def _adain(cfg: Config) -> None:
+    """AdaIN instead of CBN in the decoder (the paper's normalisation ablation)."""
+    cfg.model.decoder_norm = "adain"
+
+
+def _tiny(cfg: Config) -> None:
+    """Small images and widths so tests and smoke runs take seconds on a CPU."""
+    cfg.model.c_dim, cfg.model.hidden_size, cfg.model.n_blocks = 32, 32, 2
+    cfg.model.encoder_width, cfg.model.encoder_blocks = 8, (1, 1, 1, 1)
+    cfg.data.img_size, cfg.data.n_points, cfg.data.workers = 64, 512, 0
+    cfg.train.lr, cfg.train.batch_size, cfg.train.max_steps = 1e-3, 8, 200
+    cfg.train.validate_every, cfg.train.checkpoint_every, cfg.train.log_every = 50, 50, 10
+    cfg.train.val_batch_size, cfg.train.val_points = 8, 20_000
+
+
+PRESETS: dict[str, Callable[[Config], None]] = {
+    "onet": _onet,
+    "paper": _paper,
+    "none": _no_attention,
+    "attn12": _attention(1, 2),
+    "attn34": _attention(3, 4),
+    "attn1234": _attention(1, 2, 3, 4),
+    "adain": _adain,
+    "tiny": _tiny,
+}
+"""Named presets. Training presets: onet, paper, tiny. Model variants: none, attn12, attn34, attn1234, adain."""
+
+VARIANTS = ("none", "attn12", "attn34", "attn1234", "adain")
+
+
+def get_config(name: str = "onet") -> Config:
+    """Resolve a preset name, or several joined by "+" and applied left to right (e.g. "paper+attn34").
+
+    Raises:
+        AonetError: an unknown preset name (the message lists the known ones).
+    """
+    cfg = Config()
+    parts = [p.strip() for p in name.split("+") if p.strip()] or ["onet"]
+    for part in parts:
+        if part not in PRESETS:
+            raise AonetError(f"unknown preset {part!r}; known presets: {', '.join(PRESETS)}")
+        PRESETS[part](cfg)
+    cfg.name = "+".join(parts)
+    return cfg
+
+
+# --------------------------------------------------------------------------------------------- (de)serialise
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a dataclass config (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Convert a JSON or command-line value to the field's declared type, or raise AonetError."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null", "")):
+            if type(None) in args:
+                return None
+        others = [a for a in args if a is not type(None)]
+        return _coerce(value, others[0], where)
+    if origin is Literal:
+        if value not in args:
+            raise AonetError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
+        return value
+    if origin is tuple:
+        if isinstance(value, str):
+            value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise AonetError(f"{where}: expected a list, got {value!r}")
+        item = args[0] if args else str
+        out = tuple(_coerce(v, item, where) for v in value)
+        if args and args[-1] is not Ellipsis and len(out) != len(args):
+            raise AonetError(f"{where}: expected {len(args)} values, got {len(out)}")
+        return out
+    try:
+        if hint is bool:
+            if isinstance(value, str):
+                if value.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if value.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if hint in (int, float, str):
+            if hint is int and isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return hint(value)
+    except (TypeError, ValueError):
+        raise AonetError(f"{where}: cannot read {value!r} as {hint.__name__}") from None
+    return value
+
+
+def _fill(cls: type, data: dict[str, Any], where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise AonetError(f"{where}: unknown field(s) {', '.join(sorted(unknown))}; known: {', '.join(sorted(known))}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            if not isinstance(value, dict):
+                raise AonetError(f"{where}.{name}: expected an object")
+            kwargs[name] = _fill(hint, value, f"{where}.{name}")
+        else:
+            kwargs[name] = _coerce(value, hint, f"{where}.{name}")
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    """Rebuild a Config from `config_to_dict` output; missing fields take their defaults.
+
+    A dict holding only model fields (or {"model": {...}}) is accepted too.
+    """
+    if not isinstance(data, dict):
+        raise AonetError("config: expected a JSON object")
+    if "model" not in data and set(data) <= {f.name for f in dataclasses.fields(ModelConfig)}:
+        data = {"model": data}
+    return _fill(Config, data, "config")
+
+
+def model_config_from_dict(data: dict[str, Any]) -> ModelConfig:
+    return _fill(ModelConfig, data, "model")
+
+
+def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
+    """Apply `section.field=value` strings in place (e.g. "train.lr=1e-3", "model.attention_layers=1,2").
+
+    Raises:
+        AonetError: a malformed override, an unknown field, or a value of the wrong type.
+    """
+    hints_cache: dict[type, dict[str, Any]] = {}
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or "." not in key:
+            raise AonetError(f"override {item!r}: expected section.field=value, e.g. train.lr=1e-3")
+        section_name, _, field_name = key.strip().partition(".")
+        section = getattr(cfg, section_name, None)
+        if not dataclasses.is_dataclass(section):
+            raise AonetError(f"override {item!r}: unknown section {section_name!r} (model, data, train)")
+        cls = type(section)
+        hints = hints_cache.setdefault(cls, typing.get_type_hints(cls))
+        if field_name not in hints:
+            raise AonetError(
+                f"override {item!r}: {section_name} has no field {field_name!r}; known: {', '.join(hints)}"
+            )
+        setattr(section, field_name, _coerce(raw.strip(), hints[field_name], key))
+    return cfg
+

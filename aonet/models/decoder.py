@@ -1,0 +1,109 @@
+"""ONet's occupancy decoder: points p (B, T, 3) conditioned on a code c (B, c_dim) -> logits (B, T).
+
+net = fc_p(p); 5 x [net += fc_1(relu(norm_1(fc_0(relu(norm_0(net, c))), c)))]; logits = fc_out(relu(norm(net, c)))
+with conditional normalisation norm(x, c) = gamma(c) * N(x) + beta(c). N is BatchNorm over batch x points
+("cbn", ONet's `DecoderCBatchNorm`) or per-sample statistics over the T points ("adain", the paper's ablation).
+Layers are Linear on (B, T, C) (ONet uses Conv1d(k=1) on (B, C, T); same weights without the trailing 1).
+In eval mode CBN is folded into one per-sample scale and shift (a single fused multiply-add).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import nn
+
+
+class ConditionalNorm(nn.Module):
+    """Conditional normalisation of features x (B, T, F) by a code c (B, c_dim).
+
+    Args:
+        c_dim: code size; f_dim: feature size.
+        norm: "cbn" — affine-free BatchNorm1d over all B*T points (running statistics in eval mode);
+            "adain" — each sample normalised over its own T points (no running statistics). Note that
+            with "adain" a point's output depends on the other points queried with it.
+
+    gamma(c) starts at 1 and beta(c) at 0 (weights zero, as ONet), so the layer starts as plain BN.
+    """
+
+    def __init__(self, c_dim: int, f_dim: int, *, norm: Literal["cbn", "adain"] = "cbn", eps: float = 1e-5):
+        super().__init__()
+        if norm not in ("cbn", "adain"):
+            raise ValueError(f"norm must be 'cbn' or 'adain', got {norm!r}")
+        self.norm, self.eps = norm, eps
+        self.gamma = nn.Linear(c_dim, f_dim)
+        self.beta = nn.Linear(c_dim, f_dim)
+        self.bn = nn.BatchNorm1d(f_dim, affine=False, eps=eps) if norm == "cbn" else None
+        nn.init.zeros_(self.gamma.weight)
+        nn.init.ones_(self.gamma.bias)
+        nn.init.zeros_(self.beta.weight)
+        nn.init.zeros_(self.beta.bias)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """x (B, T, F), c (B, c_dim) -> (B, T, F)."""
+        gamma = self.gamma(c)[:, None]  # (B, 1, F)
+        beta = self.beta(c)[:, None]
+        if self.bn is None:  # AdaIN: biased variance over the points of each sample
+            var, mean = torch.var_mean(x, dim=1, keepdim=True, correction=0)
+            return gamma * (x - mean) * torch.rsqrt(var + self.eps) + beta
+        if self.training or not self.bn.track_running_stats:
+            return gamma * self.bn(x.reshape(-1, x.shape[-1])).view_as(x) + beta
+        scale = gamma * torch.rsqrt(self.bn.running_var + self.eps)  # eval: fold BN + affine into scale/shift
+        shift = beta - self.bn.running_mean * scale
+        return torch.addcmul(shift, x, scale)
+
+
+class ConditionalResnetBlock(nn.Module):
+    """Pre-activation ResNet block with conditional normalisation; the identity at initialisation.
+
+    ONet zero-initialises fc_1's weight; we zero its bias too, so the block is exactly the identity at
+    initialisation (ONet's adds a constant of at most 1/16 per channel).
+    """
+
+    def __init__(self, c_dim: int, size: int, *, norm: Literal["cbn", "adain"] = "cbn"):
+        super().__init__()
+        self.norm_0 = ConditionalNorm(c_dim, size, norm=norm)
+        self.norm_1 = ConditionalNorm(c_dim, size, norm=norm)
+        self.fc_0 = nn.Linear(size, size)
+        self.fc_1 = nn.Linear(size, size)
+        nn.init.zeros_(self.fc_1.weight)
+        nn.init.zeros_(self.fc_1.bias)
+
+    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        h = self.fc_0(torch.relu(self.norm_0(x, c)))
+        return x + self.fc_1(torch.relu(self.norm_1(h, c)))
+
+
+class OccupancyDecoder(nn.Module):
+    """Occupancy decoder f(p, c) -> logit (ONet `DecoderCBatchNorm` with z_dim = 0).
+
+    Args:
+        dim: point dimension (3).
+        c_dim: code size.
+        hidden_size: block width.
+        n_blocks: number of conditional ResNet blocks.
+        norm: "cbn" or "adain".
+    """
+
+    def __init__(
+        self,
+        *,
+        dim: int = 3,
+        c_dim: int = 256,
+        hidden_size: int = 256,
+        n_blocks: int = 5,
+        norm: Literal["cbn", "adain"] = "cbn",
+    ):
+        super().__init__()
+        self.fc_p = nn.Linear(dim, hidden_size)
+        self.blocks = nn.ModuleList(ConditionalResnetBlock(c_dim, hidden_size, norm=norm) for _ in range(n_blocks))
+        self.norm = ConditionalNorm(c_dim, hidden_size, norm=norm)
+        self.fc_out = nn.Linear(hidden_size, 1)
+
+    def forward(self, points: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        """points (B, T, dim) in the object frame, c (B, c_dim) -> logits (B, T)."""
+        net = self.fc_p(points)  # (B, T, hidden)
+        for block in self.blocks:
+            net = block(net, c)
+        return self.fc_out(torch.relu(self.norm(net, c))).squeeze(-1)

@@ -1,0 +1,198 @@
+"""Model tests: parameter counts, attention vs a naive implementation, decoder invariants, presets, bad input."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from aonet.config import ModelConfig, get_config
+from aonet.errors import AonetError
+from aonet.models import ConditionalNorm, OccupancyDecoder, ResNetEncoder, SelfAttention2d, build_model
+
+torch.set_num_threads(2)
+
+
+def n_params(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def test_parameter_counts_match_onet():
+    model = build_model("onet")
+    assert n_params(model.encoder) == 11_307_840
+    assert n_params(model.decoder) == 2_106_625
+    assert n_params(model) == 13_414_465
+
+
+@pytest.mark.parametrize("layer, extra", [(1, 5_201), (2, 20_641), (3, 82_241), (4, 328_321)])
+def test_attention_parameter_counts(layer, extra):
+    base = ResNetEncoder()
+    enc = ResNetEncoder(attention_layers=(layer,))
+    assert n_params(enc) - n_params(base) == extra
+
+
+def naive_attention(block: SelfAttention2d, z: torch.Tensor) -> torch.Tensor:
+    """Literal O(N^2) SAGAN: energy = q^T k, softmax over keys, out = v attention^T, y = gamma*out + z."""
+    b, c, h, w = z.shape
+    n = h * w
+    q = block.query(z).view(b, -1, n).permute(0, 2, 1)  # (B, N, C')
+    k = block.key(z).view(b, -1, n)  # (B, C', N)
+    energy = torch.bmm(q, k)  # (B, N, N)
+    attention = torch.softmax(energy, dim=-1)
+    v = block.value(z).view(b, -1, n)  # (B, Cv, N)
+    out = torch.bmm(v, attention.permute(0, 2, 1)).view(b, -1, h, w)
+    if block.out is not None:
+        out = block.out(out)
+    return block.gamma * out + z
+
+
+def test_attention_identity_at_init():
+    block = SelfAttention2d(32)
+    z = torch.randn(2, 32, 7, 9)
+    assert torch.equal(block(z), z)
+
+
+@pytest.mark.parametrize("form", ["sagan", "paper"])
+def test_attention_matches_naive(form):
+    torch.manual_seed(0)
+    block = SelfAttention2d(32, form=form)
+    with torch.no_grad():
+        block.gamma.fill_(0.7)
+    z = torch.randn(3, 32, 6, 5)
+    torch.testing.assert_close(block(z), naive_attention(block, z), atol=1e-5, rtol=1e-5)
+
+
+def test_attention_memory_efficient_path_matches_naive_large_n():
+    """N = 56*56 = 3136 as after layer1 at 224 px: the fused path equals the literal one (fwd and grad)."""
+    torch.manual_seed(1)
+    block = SelfAttention2d(64)
+    with torch.no_grad():
+        block.gamma.fill_(0.5)
+    z = torch.randn(1, 64, 56, 56, requires_grad=True)
+    y = block(z)
+    (g_fast,) = torch.autograd.grad(y.square().sum(), z)
+    y_ref = naive_attention(block, z)
+    (g_ref,) = torch.autograd.grad(y_ref.square().sum(), z)
+    torch.testing.assert_close(y, y_ref, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(g_fast, g_ref, atol=1e-4, rtol=1e-4)
+
+
+def test_attention_map_rows_sum_to_one():
+    block = SelfAttention2d(16)
+    a = block.attention_map(torch.randn(2, 16, 4, 4))
+    assert a.shape == (2, 16, 16)
+    torch.testing.assert_close(a.sum(-1), torch.ones(2, 16))
+
+
+def test_attention_encoder_at_init_equals_plain_encoder():
+    torch.manual_seed(0)
+    plain = ResNetEncoder(width=8, blocks=(1, 1, 1, 1), c_dim=16).eval()
+    attn = ResNetEncoder(width=8, blocks=(1, 1, 1, 1), c_dim=16, attention_layers=(1, 2, 3, 4)).eval()
+    missing, unexpected = attn.load_state_dict(plain.state_dict(), strict=False)
+    assert not unexpected and all(k.startswith("attention.") for k in missing)
+    x = torch.rand(2, 3, 64, 64)
+    assert torch.equal(attn(x), plain(x))
+
+
+def test_full_size_attention_encoder_at_init_equals_plain():
+    torch.manual_seed(0)
+    plain = ResNetEncoder().eval()
+    attn = ResNetEncoder(attention_layers=(1, 2)).eval()
+    attn.load_state_dict(plain.state_dict(), strict=False)
+    x = torch.rand(1, 3, 224, 224)
+    with torch.no_grad():
+        assert torch.equal(attn(x), plain(x))
+
+
+def test_decoder_blocks_are_identity_at_init():
+    dec = OccupancyDecoder(c_dim=16, hidden_size=32, n_blocks=3)
+    x, c = torch.randn(2, 50, 32), torch.randn(2, 16)
+    for block in dec.blocks:
+        for mode in (True, False):
+            block.train(mode)
+            assert torch.equal(block(x, c), x)
+
+
+def test_cbn_matches_formula_train_and_eval():
+    torch.manual_seed(0)
+    norm = ConditionalNorm(8, 16)
+    nn.init.normal_(norm.gamma.weight)
+    nn.init.normal_(norm.beta.weight)
+    x, c = torch.randn(3, 40, 16) * 2 + 1, torch.randn(3, 8)
+    gamma, beta = norm.gamma(c)[:, None], norm.beta(c)[:, None]
+    flat = x.reshape(-1, 16)
+    mean, var = flat.mean(0), flat.var(0, unbiased=False)
+    expected = gamma * (x - mean) / torch.sqrt(var + 1e-5) + beta
+    torch.testing.assert_close(norm.train()(x, c), expected, atol=1e-5, rtol=1e-5)
+    # eval mode uses running statistics: folded scale/shift equals the textbook form
+    norm.bn.running_mean.copy_(torch.randn(16))
+    norm.bn.running_var.copy_(torch.rand(16) + 0.5)
+    rm, rv = norm.bn.running_mean, norm.bn.running_var
+    expected = gamma * (x - rm) / torch.sqrt(rv + 1e-5) + beta
+    torch.testing.assert_close(norm.eval()(x, c), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_adain_normalises_per_sample():
+    torch.manual_seed(0)
+    norm = ConditionalNorm(8, 16, norm="adain")
+    x = torch.randn(3, 200, 16) * torch.tensor([1.0, 5.0, 0.1])[:, None, None] + torch.tensor([0.0, 3.0, -2.0])[:, None, None]
+    y = norm(x, torch.randn(3, 8))  # gamma = 1, beta = 0 at init
+    torch.testing.assert_close(y.mean(1), torch.zeros(3, 16), atol=1e-5, rtol=0)
+    var = x.var(1, unbiased=False)
+    torch.testing.assert_close(y.var(1, unbiased=False), var / (var + 1e-5), atol=1e-5, rtol=1e-5)
+    # per sample: scaling one sample changes nothing for the others, and nothing for itself
+    x2 = x.clone()
+    x2[1] *= 10
+    torch.testing.assert_close(norm(x2, torch.zeros(3, 8)), norm(x, torch.zeros(3, 8)), atol=1e-4, rtol=1e-4)
+    assert norm.bn is None and all("running" not in k for k in norm.state_dict())
+
+
+@pytest.mark.parametrize("preset", ["onet", "attn12", "attn34", "attn1234", "adain", "tiny", "paper"])
+def test_forward_backward_every_preset(preset):
+    torch.manual_seed(0)
+    cfg = get_config(preset)
+    model = build_model(cfg).train()
+    size = 64 if preset != "tiny" else cfg.data.img_size
+    images = torch.rand(2, 3, size, size)
+    points = torch.rand(2, 64, 3) * 1.1 - 0.55
+    logits = model(points, images)
+    assert logits.shape == (2, 64)
+    loss = F.binary_cross_entropy_with_logits(logits, (points.norm(dim=-1) < 0.3).float())
+    loss.backward()
+    grads = [p.grad for p in model.parameters() if p.requires_grad]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    # ONet's init zeroes gamma(c)/beta(c) weights, so the code gets gradient from the second step on
+    torch.optim.SGD(model.parameters(), lr=0.1).step()
+    model.zero_grad()
+    F.binary_cross_entropy_with_logits(model(points, images), (points.norm(dim=-1) < 0.3).float()).backward()
+    assert model.encoder.fc.weight.grad.abs().sum() > 0
+    if cfg.model.attention_layers:  # gamma gets a gradient, so attention can switch on
+        assert all(model.encoder.attention[k].gamma.grad.abs() > 0 for k in model.encoder.attention)
+
+
+def test_tiny_attention_composes():
+    model = build_model("tiny+attn34")
+    assert model.encoder.attention_layers == (3, 4)
+    assert model.config.c_dim == 32
+
+
+@pytest.mark.parametrize(
+    "images, points, match",
+    [
+        (torch.rand(2, 64, 64), torch.rand(2, 10, 3), r"images: expected a \(B, 3, H, W\).*got \(2, 64, 64\)"),
+        (torch.rand(2, 1, 64, 64), torch.rand(2, 10, 3), r"got \(2, 1, 64, 64\)"),
+        (torch.randint(0, 255, (2, 3, 64, 64), dtype=torch.uint8), torch.rand(2, 10, 3), "floating-point"),
+        (torch.rand(2, 3, 64, 64), torch.rand(2, 10), r"points: expected a \(B, T, 3\).*got \(2, 10\)"),
+        (torch.rand(2, 3, 64, 64), torch.rand(2, 10, 2), r"got \(2, 10, 2\)"),
+        (torch.rand(2, 3, 64, 64), torch.rand(3, 10, 3), r"code: expected \(B=3"),
+        ("not a tensor", torch.rand(2, 10, 3), "got str"),
+    ],
+)
+def test_bad_input_shapes(images, points, match):
+    model = build_model("tiny")
+    with pytest.raises(ValueError, match=match):
+        model(points, images)
+
+
+def test_attention_layers_validated():
+    with pytest.raises(ValueError, match="subset of 1..4"):
+        build_model(ModelConfig(attention_layers=(5,)))
