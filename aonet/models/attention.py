@@ -41,9 +41,14 @@ class SelfAttention2d(nn.Module):
     def attend(self, z: torch.Tensor) -> torch.Tensor:
         """The attention output a (B, C, H, W), before the gamma-scaled residual."""
         b, _, h, w = z.shape
+        # SDPA's fused (flash) kernel needs contiguous (B, N, C) inputs of equal head size; otherwise it falls
+        # back to a path that materialises (B, N, N) and is several times slower. Zero-padding q and k to the
+        # value width leaves every dot product unchanged.
         q = self.query(z).flatten(2).transpose(1, 2)  # (B, N, C/k)
         k = self.key(z).flatten(2).transpose(1, 2)  # (B, N, C/k)
-        v = self.value(z).flatten(2).transpose(1, 2)  # (B, N, Cv)
+        v = self.value(z).flatten(2).transpose(1, 2).contiguous()  # (B, N, Cv)
+        pad = (0, v.shape[-1] - q.shape[-1])
+        q, k = F.pad(q, pad).contiguous(), F.pad(k, pad).contiguous()
         a = F.scaled_dot_product_attention(q[:, None], k[:, None], v[:, None], scale=1.0)[:, 0]  # (B, N, Cv)
         # back to (B, Cv, H, W) in z's memory format, so gamma = 0 reproduces z bit for bit downstream
         fmt = torch.channels_last if z.is_contiguous(memory_format=torch.channels_last) and not z.is_contiguous() \
