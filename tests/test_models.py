@@ -196,3 +196,33 @@ def test_bad_input_shapes(images, points, match):
 def test_attention_layers_validated():
     with pytest.raises(ValueError, match="subset of 1..4"):
         build_model(ModelConfig(attention_layers=(5,)))
+
+
+def _randomised_eval_decoder(**kwargs) -> OccupancyDecoder:
+    torch.manual_seed(0)
+    dec = OccupancyDecoder(**kwargs)
+    with torch.no_grad():
+        for p in dec.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+        for m in dec.modules():
+            if isinstance(m, nn.BatchNorm1d):
+                m.running_mean.normal_()
+                m.running_var.uniform_(0.5, 2.0)
+    return dec.eval()
+
+
+def test_folded_decoder_matches_eval_decoder():
+    dec = _randomised_eval_decoder(c_dim=16, hidden_size=32, n_blocks=3)
+    c, points = torch.randn(1, 16), torch.rand(1000, 3) * 1.1 - 0.55
+    with torch.no_grad():
+        ref = dec(points[None], c)[0]
+    torch.testing.assert_close(dec.fold(c)(points), ref, atol=1e-5, rtol=1e-5)
+    bf16 = dec.fold(c, dtype=torch.bfloat16)(points)
+    assert bf16.dtype == torch.float32 and (bf16 - ref).abs().max() < 0.05 * ref.abs().max()
+
+
+def test_fold_refuses_train_mode_and_adain():
+    with pytest.raises(ValueError, match="eval mode"):
+        OccupancyDecoder(c_dim=8, hidden_size=8).train().fold(torch.randn(8))
+    with pytest.raises(ValueError, match="AdaIN"):
+        OccupancyDecoder(c_dim=8, hidden_size=8, norm="adain").eval().fold(torch.randn(8))
