@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import time
@@ -42,6 +41,20 @@ def time_encoder(attention: tuple[int, ...], batch: int, reps: int, bf16: bool) 
     return sorted(times)[len(times) // 2]
 
 
+def _status_kib(field: str) -> int:
+    for line in open("/proc/self/status"):
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def _reset_peak_rss() -> int:
+    """Reset the kernel's peak-RSS mark (Linux) and return the current RSS in KiB."""
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    return _status_kib("VmRSS")
+
+
 def _attention_peak(mode: str, batch: int) -> None:
     """Child process: print peak RSS (MiB) of forward + backward through one layer1 attention block."""
     from aonet.models import SelfAttention2d
@@ -50,7 +63,7 @@ def _attention_peak(mode: str, batch: int) -> None:
     block = SelfAttention2d(64)
     block.gamma.data.fill_(0.1)
     z = torch.randn(batch, 64, 56, 56, requires_grad=True)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base = _reset_peak_rss()
     if mode == "fused":
         y = block(z)
     elif mode == "naive":
@@ -63,8 +76,7 @@ def _attention_peak(mode: str, batch: int) -> None:
     else:
         y = z * 1.0
     y.square().mean().backward()
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"mode": mode, "peak_mib": (peak - base) / 1024}))
+    print(json.dumps({"mode": mode, "peak_mib": (_status_kib("VmHWM") - base) / 1024}))
 
 
 def attention_memory(batch: int) -> dict[str, float]:
