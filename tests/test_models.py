@@ -6,7 +6,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from aonet.config import ModelConfig, get_config
-from aonet.errors import AonetError
 from aonet.models import ConditionalNorm, OccupancyDecoder, ResNetEncoder, SelfAttention2d, build_model
 
 torch.set_num_threads(2)
