@@ -1,0 +1,183 @@
+"""`aonet reconstruct` (images -> meshes), `aonet train-router` and `aonet demo` (the Gradio app)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("reconstruct", help="reconstruct meshes from images (files, folders or globs)")
+    p.add_argument("images", nargs="+", help="image files, folders of images, or glob patterns")
+    p.add_argument("-o", "--out", required=True, help="folder for the meshes")
+    _add_model_args(p, required=True)
+    p.add_argument("--category", help="use this category's model (name or synset), bypassing the router")
+    p.add_argument("--format", default="obj", choices=("obj", "ply", "off", "glb", "stl"), help="mesh file format")
+    _add_extract_args(p)
+    p.add_argument("--save-input", action="store_true", help="also write the framed input image as <name>_input.png")
+    p.set_defaults(func=run_reconstruct)
+
+    p = subparsers.add_parser("train-router", help="train the ensemble's category router (image classifier)")
+    p.add_argument("--data", required=True, help="dataset root in ONet's layout")
+    p.add_argument("--out", required=True, help="router folder to write")
+    p.add_argument("--categories", help="comma-separated names or synsets (default: all in the dataset)")
+    p.add_argument("--init-run", help="start from this reconstruction run's encoder (trains a linear head on it)")
+    p.add_argument("--finetune", action="store_true", help="with --init-run: train the whole network, not just the head")
+    p.add_argument("--width", type=int, default=16, help="from scratch: ResNet layer1 channels (64 = ResNet-18)")
+    p.add_argument("--blocks", default="1,1,1,1", help="from scratch: blocks per ResNet layer (2,2,2,2 = ResNet-18)")
+    p.add_argument("--img-size", type=int, default=64, help="from scratch: input size in pixels")
+    p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--device", default="auto", help="auto (cuda > mps > cpu) or a torch device")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.set_defaults(func=run_train_router)
+
+    p = subparsers.add_parser("demo", help="serve the Gradio demo (photo -> mesh, comparison, user study)")
+    _add_model_args(p, required=True)
+    p.add_argument("--compare", help="a second run shown side by side (e.g. --run no-attention --compare attention)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: local only)")
+    p.add_argument("--port", type=int, default=7860)
+    p.add_argument("--examples", help="folder of example images (default: generated ones)")
+    p.add_argument("--votes", default="votes.csv", help="CSV file the user-study votes are appended to")
+    p.add_argument("--concurrency", type=int, default=1, help="reconstructions running at once")
+    p.add_argument("--max-upload-mb", type=float, default=20.0)
+    p.add_argument("--share", action="store_true", help="ask Gradio for a public share link (needs internet)")
+    _add_extract_args(p)
+    p.set_defaults(func=run_demo)
+
+
+def _add_model_args(p: argparse.ArgumentParser, required: bool) -> None:
+    g = p.add_mutually_exclusive_group(required=required)
+    g.add_argument("--run", help="trained run folder (model.safetensors + config.json)")
+    g.add_argument("--ensemble", help="ensemble manifest JSON (per-category runs + router)")
+    p.add_argument("--device", default="auto", help="auto (cuda > mps > cpu) or a torch device")
+
+
+def _add_extract_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--resolution0", type=int, default=32, help="MISE coarse resolution")
+    p.add_argument("--upsampling-steps", type=int, default=2, help="MISE subdivision levels")
+    p.add_argument("--dense", type=int, help="evaluate a dense grid of this many cells instead of MISE (e.g. 256)")
+    p.add_argument("--threshold", type=float, default=0.2, help="occupancy probability of the surface")
+    p.add_argument("--simplify", type=int, help="decimate meshes to about this many faces")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 decoder (faster on AMX CPUs and GPUs)")
+    p.add_argument("--foreground-ratio", type=float, default=None,
+                   help="object's longest side over the image side after recentring (default 0.8; 0 = keep framing)")
+    p.add_argument("--background", default="auto", choices=("auto", "remove", "keep"),
+                   help="auto: alpha / plain-background detection; remove: rembg (optional, local model); "
+                        "keep: no recentring")
+    p.add_argument("--first-frame", action="store_true", help="accept animated images by using their first frame")
+
+
+def _options(args: argparse.Namespace) -> dict:
+    from aonet.images import DEFAULT_FOREGROUND_RATIO
+    from aonet.reconstruct import ExtractOptions, ImageOptions
+
+    ratio = args.foreground_ratio
+    ratio = DEFAULT_FOREGROUND_RATIO if ratio is None else (None if ratio == 0 else ratio)
+    return {
+        "extract": ExtractOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps,
+                                  dense=args.dense, threshold=args.threshold, simplify=args.simplify, bf16=args.bf16),
+        "image": ImageOptions(foreground_ratio=ratio, background=args.background, first_frame=args.first_frame),
+    }
+
+
+def load_reconstructor(args: argparse.Namespace):
+    """The Reconstructor named by --run / --ensemble with the extraction and image flags."""
+    from aonet.reconstruct import Reconstructor
+
+    if args.run:
+        return Reconstructor.from_run(args.run, device=args.device, **_options(args))
+    return Reconstructor.from_ensemble(args.ensemble, device=args.device, **_options(args))
+
+
+def run_reconstruct(args: argparse.Namespace) -> int:
+    import logging
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from aonet.errors import AonetError
+    from aonet.reconstruct import expand_inputs, export_mesh
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if not 0.0 < args.threshold < 1.0:
+        raise AonetError(f"--threshold must be in (0, 1), got {args.threshold}")
+    paths, failures = expand_inputs(args.images)
+    rec = load_reconstructor(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    used: set[str] = set()
+    done = 0
+    for path in tqdm(paths, desc="reconstruct", unit="image", file=sys.stderr, disable=len(paths) < 2):
+        try:
+            result = rec.run(path, category=args.category, name=str(path))
+            stem = path.stem
+            n = 1
+            while stem in used:
+                stem, n = f"{path.stem}_{n}", n + 1
+            target = export_mesh(result.mesh, out / f"{stem}.{args.format}", args.format)
+            used.add(stem)
+            if args.save_input:
+                from torchvision.utils import save_image
+
+                save_image(result.image, out / f"{stem}_input.png")
+        except (AonetError, FileNotFoundError) as exc:
+            reason = str(exc).removeprefix(f"{path}: ")  # messages start with the file name already
+            failures.append((str(path), reason))
+            tqdm.write(f"FAILED {path}: {reason}", file=sys.stderr)
+            continue
+        t = result.timings
+        route = f"  model {result.route.describe()}" if result.route.reason != "single" else ""
+        tqdm.write(f"{path} -> {target}  {len(result.mesh.faces)} faces  {t['total']:.2f} s (prepare {t['prepare']:.2f}, "
+                   f"encode {t['encode']:.2f}, extract {t['extract']:.2f}){route}")
+        for note in result.info.notes:
+            tqdm.write(f"  note: {note}")
+        done += 1
+    print(f"{done} of {done + len(failures)} image(s) reconstructed into {out}")
+    if failures:
+        print(f"{len(failures)} failed:", file=sys.stderr)
+        for name, reason in failures:
+            print(f"  {name}: {reason}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_train_router(args: argparse.Namespace) -> int:
+    import logging
+
+    import torch
+
+    from aonet.router import train_router
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    torch.set_num_threads(max(1, min(torch.get_num_threads(), 8)))
+    blocks = tuple(int(b) for b in args.blocks.split(","))
+    cats = [c.strip() for c in args.categories.split(",")] if args.categories else None
+    report = train_router(
+        args.data, args.out, categories=cats, init_run=args.init_run, freeze=not args.finetune if args.init_run else False,
+        width=args.width, blocks=blocks, img_size=args.img_size, steps=args.steps, batch_size=args.batch_size,
+        lr=args.lr, device=args.device, seed=args.seed, workers=args.workers,
+    )
+    print(f"router trained ({report.steps} steps, {report.seconds:.1f} s) -> {args.out}")
+    print("test split, view 000, top-1 accuracy:")
+    print(report.table())
+    return 0
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    import logging
+
+    from aonet.demo import build_demo, launch
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    from aonet.reconstruct import Reconstructor
+
+    main = load_reconstructor(args)
+    compare = Reconstructor.from_run(args.compare, device=args.device, **_options(args)) if args.compare else None
+    demo = build_demo(main, compare=compare, examples=args.examples, votes_path=args.votes,
+                      concurrency=args.concurrency, max_upload_mb=args.max_upload_mb,
+                      labels=(args.run or args.ensemble, args.compare))
+    launch(demo, host=args.host, port=args.port, share=args.share, max_upload_mb=args.max_upload_mb)
+    return 0

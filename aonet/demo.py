@@ -1,0 +1,409 @@
+"""Gradio demo: photo -> mesh in a 3D viewer, "no attention vs attention" side by side, the router's choice,
+per-stage timing, an attention-map overlay, and the paper's pairwise user study with votes appended to a CSV.
+
+`build_demo(reconstructor, compare=None, ...)` returns a `gr.Blocks`; models are loaded by the caller, once.
+Nothing heavy happens at import (gradio is imported inside the functions). Requests go through Gradio's queue
+with a bounded concurrency; errors are shown in the page (and raised to API clients) and the app keeps serving.
+API endpoints (gradio_client): "/reconstruct" (image path -> viewer mesh, download, compare mesh, compare
+download, framed input, attention overlay, details markdown), "/next_pair", "/vote_left", "/vote_right".
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import os
+import random
+import tempfile
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+QUESTION = "Which mesh is the more accurate 3D representation of the image?"
+VOTE_FIELDS = ["time", "session", "pair", "left", "right", "choice"]
+
+
+# ------------------------------------------------------------------------------------------------- helpers
+
+
+def example_images(folder: str | os.PathLike, categories: tuple[str, ...] = ("chair", "airplane", "lamp", "car"),
+                   img_size: int = 137) -> list[Path]:
+    """Write one Choy-style render per category of the synthetic set (white background) and return the paths.
+
+    Deterministic; reuses files already there.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, name in enumerate(categories):
+        path = folder / f"{name}.png"
+        if not path.is_file():
+            from PIL import Image
+
+            from aonet.data.build import normalize_mesh
+            from aonet.data.render import choy_cameras, render_views
+            from aonet.data.synthetic import generate_shape
+
+            mesh, _, _ = normalize_mesh(generate_shape(name, 0))
+            radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
+            cams, worlds = choy_cameras(1, radius, np.random.default_rng([7, i]), img_size=img_size)
+            Image.fromarray(render_views(mesh, cams, worlds, img_size=img_size)[0]).save(path)
+        paths.append(path)
+    return paths
+
+
+def heat_overlay(image: np.ndarray, heat: np.ndarray, alpha: float = 0.55) -> np.ndarray:
+    """Blend a heat map over an image.
+
+    Args:
+        image: (H, W, 3) float in [0, 1].
+        heat: (H, W) float in [0, 1].
+
+    Returns:
+        (H, W, 3) uint8: the image blended with a black-red-yellow-white colour ramp of `heat`.
+    """
+    ramp = np.stack([np.clip(3 * heat, 0, 1), np.clip(3 * heat - 1, 0, 1), np.clip(3 * heat - 2, 0, 1)], axis=-1)
+    weight = alpha * (0.35 + 0.65 * heat[..., None])
+    return (255 * np.clip((1 - weight) * image + weight * ramp, 0, 1) + 0.5).astype(np.uint8)
+
+
+def attention_overlay(model: Any, image: Any) -> np.ndarray | None:
+    """Attention received per position, for each attention block of the model's encoder, over the input.
+
+    For block k with input z (1, C, H, W), A = attention_map(z) is (1, N, N) with rows summing to 1 (row i: where
+    position i looks); the mean over rows is the attention each position *receives*. It is normalised to [0, 1],
+    upsampled to the image and shown as a heat map; one panel per block, left to right in layer order.
+
+    Args:
+        model: an OccupancyNetwork in eval mode.
+        image: (3, S, S) float tensor in [0, 1], the framed input the model sees.
+
+    Returns:
+        (S, S * n_blocks, 3) uint8, or None when the model has no attention.
+    """
+    import torch
+
+    encoder = model.encoder
+    if len(encoder.attention) == 0:
+        return None
+    captured: dict[str, torch.Tensor] = {}
+    hooks = [block.register_forward_pre_hook(lambda _m, args, key=key: captured.__setitem__(key, args[0]))
+             for key, block in encoder.attention.items()]
+    device = next(model.parameters()).device
+    try:
+        with torch.inference_mode():
+            encoder.feature_maps(image[None].to(device))
+            panels = []
+            for key, block in encoder.attention.items():
+                z = captured[key]
+                received = block.attention_map(z)[0].mean(dim=0)  # (N,)
+                h, w = z.shape[-2:]
+                heat = received.view(1, 1, h, w).float()
+                heat = torch.nn.functional.interpolate(heat, size=image.shape[-2:], mode="bilinear", align_corners=False)
+                heat = heat[0, 0]
+                heat = (heat - heat.min()) / (heat.max() - heat.min() + 1e-12)
+                panels.append(heat_overlay(image.permute(1, 2, 0).cpu().numpy(), heat.cpu().numpy()))
+    finally:
+        for hook in hooks:
+            hook.remove()
+    return np.concatenate(panels, axis=1)
+
+
+def details_markdown(result: Any, label: str, rec: Any) -> str:
+    """Route, timings and mesh size of one Reconstruction, as Markdown."""
+    lines = [f"**{label}**: {len(result.mesh.faces):,} faces, {len(result.mesh.vertices):,} vertices"]
+    route = result.route
+    if route.top:
+        tops = ", ".join(f"{name} {p:.0%}" for _, name, p in route.top)
+        chosen = rec.category_name(route.model) if route.model not in ("default", "fallback") else route.model
+        lines.append(f"- router: {tops} → **{chosen}** model ({route.reason})")
+    elif route.reason == "override":
+        lines.append(f"- category chosen by hand: {rec.category_name(route.model)}")
+    t = result.timings
+    stages = " · ".join(f"{k} {t[k] * 1000:.0f} ms" for k in ("prepare", "route", "encode", "field", "marching_cubes",
+                                                               "simplify") if t.get(k))
+    lines.append(f"- time {t['total']:.2f} s: {stages}")
+    lines.append(f"- points evaluated: {result.stats.get('points_evaluated', 0):,}; framing: {result.info.background}"
+                 + "".join(f"; {n}" for n in result.info.notes))
+    return "\n".join(lines)
+
+
+@dataclass
+class VoteBook:
+    """Append-only CSV of user-study votes, with a lock so concurrent requests do not interleave rows."""
+
+    path: Path
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+        self.lock = threading.Lock()
+
+    def append(self, session: str, pair: str, left: str, right: str, choice: str) -> None:
+        with self.lock:
+            new = not self.path.is_file() or self.path.stat().st_size == 0
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.path, "a", newline="") as f:
+                writer = csv.writer(f)
+                if new:
+                    writer.writerow(VOTE_FIELDS)
+                writer.writerow([time.strftime("%Y-%m-%dT%H:%M:%S"), session, pair, left, right, choice])
+                f.flush()
+                os.fsync(f.fileno())
+
+    def tally(self) -> dict[str, int]:
+        """Votes won per model label."""
+        counts: dict[str, int] = {}
+        with self.lock:
+            if not self.path.is_file():
+                return counts
+            with open(self.path, newline="") as f:
+                for row in csv.DictReader(f):
+                    counts[row["choice"]] = counts.get(row["choice"], 0) + 1
+        return counts
+
+    def tally_markdown(self) -> str:
+        counts = self.tally()
+        total = sum(counts.values())
+        if not total:
+            return "No votes yet."
+        rows = "\n".join(f"| {label} | {n} | {n / total:.0%} |" for label, n in sorted(counts.items()))
+        return f"| model | votes | share |\n|---|---|---|\n{rows}\n\n{total} vote(s) in `{self.path}`"
+
+
+# ------------------------------------------------------------------------------------------------- the app
+
+
+def build_demo(
+    reconstructor: Any,
+    *,
+    compare: Any | None = None,
+    labels: tuple[str | None, str | None] = (None, None),
+    examples: str | os.PathLike | list | None = None,
+    votes_path: str | os.PathLike = "votes.csv",
+    concurrency: int = 1,
+    max_upload_mb: float = 20.0,
+    work_dir: str | os.PathLike | None = None,
+):
+    """Build the Gradio app.
+
+    Args:
+        reconstructor: an `aonet.reconstruct.Reconstructor` (single run or ensemble), already loaded.
+        compare: a second Reconstructor shown side by side and used for the user study (e.g. the model without
+            attention next to the one with it).
+        labels: display names of (reconstructor, compare); default "model A" / "model B".
+        examples: a folder of images, a list of paths, or None to render synthetic examples.
+        votes_path: CSV the user-study votes are appended to.
+        concurrency: reconstructions running at once (Gradio queue concurrency limit).
+        max_upload_mb: uploads larger than this are refused (also pass it to `launch`).
+        work_dir: where meshes for the viewer are written (default: a new temporary folder).
+
+    Returns:
+        gr.Blocks (not launched; see `launch`).
+    """
+    os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
+    import gradio as gr
+
+    from aonet.errors import AonetError
+    from aonet.images import IMAGE_SUFFIXES, open_image
+    from aonet.reconstruct import export_mesh
+
+    work = Path(work_dir or tempfile.mkdtemp(prefix="aonet-demo-"))
+    work.mkdir(parents=True, exist_ok=True)
+    label_a = labels[0] or "model A"
+    label_b = (labels[1] or "model B") if compare is not None else None
+    if label_a == label_b:
+        label_a, label_b = f"A: {label_a}", f"B: {label_b}"
+    if examples is None:
+        try:
+            example_paths = example_images(work / "examples")
+        except Exception as exc:  # examples are a convenience; never block the demo
+            log.warning("could not render example images: %s", exc)
+            example_paths = []
+    elif isinstance(examples, (list, tuple)):
+        example_paths = [Path(p) for p in examples]
+    else:
+        example_paths = sorted(p for p in Path(examples).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    votes = VoteBook(Path(votes_path))
+    lock = threading.Lock()  # one reconstruction per model at a time (torch threads are shared anyway)
+    max_bytes = int(max_upload_mb * 1e6)
+    category_choices = ["auto"] + [f"{reconstructor.category_name(s)} ({s})" for s in reconstructor.categories]
+
+    def run_one(rec: Any, image: str, category: str | None, tag: str) -> tuple[Any, Path, Path]:
+        with lock:
+            result = rec.run(image, category=category, name=Path(image).name)
+        if len(result.mesh.faces) == 0:
+            raise AonetError(f"{tag}: the predicted mesh is empty at threshold {rec.extract.threshold}")
+        stem = f"{uuid.uuid4().hex[:8]}-{tag}"
+        view = export_mesh(result.mesh, work / f"{stem}.glb")
+        download = export_mesh(result.mesh, work / f"{stem}.obj")
+        return result, view, download
+
+    def reconstruct(image: str | None, category: str = "auto"):
+        """Image file -> (viewer mesh, download, compare viewer mesh, compare download, framed input,
+        attention overlay, details)."""
+        if not image:
+            raise gr.Error("Upload an image or pick an example first.")
+        try:
+            if os.path.getsize(image) > max_bytes:
+                raise AonetError(f"{Path(image).name}: larger than the {max_upload_mb:g} MB upload limit")
+            cat = None if not category or category == "auto" else category.rsplit("(", 1)[-1].rstrip(")")
+            result, view, download = run_one(reconstructor, image, cat, "a")
+            text = [details_markdown(result, label_a, reconstructor)]
+            model = reconstructor.models[result.route.model]
+            overlay = attention_overlay(model, result.image)
+            c_view = c_download = None
+            if compare is not None:
+                c_result, c_view, c_download = run_one(compare, image, None, "b")
+                text.append(details_markdown(c_result, label_b, compare))
+                if overlay is None:
+                    overlay = attention_overlay(next(iter(compare.models.values())), c_result.image)
+            framed = (result.image.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+            if overlay is None:
+                text.append("_No attention blocks in these models, so no attention map._")
+            return str(view), str(download), c_view and str(c_view), c_download and str(c_download), framed, \
+                overlay, "\n\n".join(text)
+        except (AonetError, FileNotFoundError) as exc:
+            raise gr.Error(str(exc)) from None
+        except Exception as exc:  # unexpected: log it, tell the user, keep serving
+            log.exception("reconstruction failed")
+            raise gr.Error(f"reconstruction failed: {type(exc).__name__}: {exc}") from None
+
+    def show_upload(image: str | None):
+        """Uploaded file -> the upright image as decoded by aonet (or the reason it cannot be used)."""
+        if not image:
+            return None
+        try:
+            if os.path.getsize(image) > max_bytes:
+                raise AonetError(f"{Path(image).name}: larger than the {max_upload_mb:g} MB upload limit")
+            rgba, _, _ = open_image(image, name=Path(image).name, first_frame=reconstructor.image.first_frame)
+        except (AonetError, FileNotFoundError) as exc:
+            raise gr.Error(str(exc)) from None
+        rgba.thumbnail((512, 512))
+        return np.asarray(rgba)
+
+    # ----------------------------------------------------------------------------------- user study
+    study_pairs = [str(p) for p in example_paths]
+    cache: dict[tuple[str, str], str] = {}
+
+    def mesh_for(which: str, image: str) -> str:
+        key = (which, image)
+        if key not in cache:
+            rec = reconstructor if which == label_a else compare
+            _, view, _ = run_one(rec, image, None, "s")
+            cache[key] = str(view)
+        return cache[key]
+
+    def next_pair(state: dict | None):
+        """-> (image, left mesh, right mesh, status, state). Picks a pair this session has not voted on."""
+        state = dict(state or {})
+        state.setdefault("session", uuid.uuid4().hex[:12])  # gr.State is per browser session
+        voted = set(state.get("voted", []))
+        remaining = [p for p in study_pairs if p not in voted]
+        if compare is None:
+            return None, None, None, "The user study needs two models: start the demo with `--compare RUN`.", state
+        if not remaining:
+            state["current"] = None
+            return None, None, None, f"You have voted on all {len(study_pairs)} pairs — thank you!", state
+        rng = random.Random(f"{state['session']}-{len(voted)}")
+        pair = rng.choice(remaining)
+        left, right = (label_a, label_b) if rng.random() < 0.5 else (label_b, label_a)
+        try:
+            left_mesh, right_mesh = mesh_for(left, pair), mesh_for(right, pair)
+        except AonetError as exc:
+            raise gr.Error(str(exc)) from None
+        state.update(current=pair, left=left, right=right)
+        status = f"Pair {len(voted) + 1} of {len(study_pairs)}. {QUESTION}"
+        return pair, left_mesh, right_mesh, status, state
+
+    def vote(side: str, state: dict | None):
+        """Record a vote for "left" or "right" on the current pair, then show the next pair and the tally."""
+        state = dict(state or {})
+        pair = state.get("current")
+        if side not in ("left", "right"):
+            raise gr.Error("vote must be 'left' or 'right'")
+        if not pair:
+            raise gr.Error("No pair to vote on: press 'Next pair'.")
+        voted = list(state.get("voted", []))
+        if pair in voted:  # one vote per pair per session
+            raise gr.Error("You already voted on this pair.")
+        choice = state["left"] if side == "left" else state["right"]
+        votes.append(state["session"], Path(pair).name, state["left"], state["right"], choice)
+        state["voted"] = voted + [pair]
+        state["current"] = None
+        return (*next_pair(state), votes.tally_markdown())
+
+    def vote_left(state: dict | None):
+        return vote("left", state)
+
+    def vote_right(state: dict | None):
+        return vote("right", state)
+
+    with gr.Blocks(title="aonet: attention Occupancy Networks", analytics_enabled=False) as demo:
+        gr.Markdown("## aonet — single-image 3D reconstruction (attention-based Occupancy Networks)\n"
+                    "Upload a photo of one object (ideally on a plain background) or pick an example.")
+        with gr.Tab("Reconstruct"):
+            with gr.Row():
+                with gr.Column(scale=1):
+                    # a File, not an Image, input: every upload reaches aonet.images unmodified, so broken files get
+                    # aonet's per-file message instead of a Pillow traceback inside Gradio's preprocessing
+                    image = gr.File(label="Photo (PNG, JPEG, WebP, TIFF, GIF, BMP)", file_types=["image"],
+                                    type="filepath", height=90)
+                    preview = gr.Image(label="Upload", interactive=False, height=220)
+                    category = gr.Dropdown(category_choices, value="auto", label="Category (router when auto)",
+                                           visible=len(category_choices) > 1)
+                    button = gr.Button("Reconstruct", variant="primary")
+                    if example_paths:
+                        gr.Examples([[str(p)] for p in example_paths], inputs=[image], label="Examples")
+                    framed = gr.Image(label="What the model sees (framed)", interactive=False, height=200)
+                    overlay = gr.Image(label="Attention received per position", interactive=False, height=200)
+                with gr.Column(scale=2):
+                    with gr.Row():
+                        view_a = gr.Model3D(label=label_a, height=380, clear_color=(1, 1, 1, 1))
+                        view_b = gr.Model3D(label=label_b or "", height=380, clear_color=(1, 1, 1, 1),
+                                            visible=compare is not None)
+                    with gr.Row():
+                        file_a = gr.File(label=f"Download ({label_a})")
+                        file_b = gr.File(label=f"Download ({label_b})", visible=compare is not None)
+                    details = gr.Markdown()
+            image.change(show_upload, inputs=[image], outputs=[preview], api_name="preview")
+            button.click(reconstruct, inputs=[image, category],
+                         outputs=[view_a, file_a, view_b, file_b, framed, overlay, details], api_name="reconstruct",
+                         concurrency_limit=concurrency, concurrency_id="reconstruct")
+        with gr.Tab("User study"):
+            gr.Markdown(f"### {QUESTION}\nLeft and right are shuffled for every pair; one vote per pair.")
+            state = gr.State({})
+            with gr.Row():
+                study_image = gr.Image(label="Image", interactive=False, height=260)
+                left = gr.Model3D(label="Left", height=320, clear_color=(1, 1, 1, 1))
+                right = gr.Model3D(label="Right", height=320, clear_color=(1, 1, 1, 1))
+            status = gr.Markdown("Press **Next pair** to start.")
+            with gr.Row():
+                next_button = gr.Button("Next pair")
+                left_button = gr.Button("Left is more accurate", variant="primary")
+                right_button = gr.Button("Right is more accurate", variant="primary")
+            tally = gr.Markdown(votes.tally_markdown())
+            pair_outputs = [study_image, left, right, status, state]
+            next_button.click(next_pair, inputs=[state], outputs=pair_outputs, api_name="next_pair",
+                              concurrency_id="reconstruct")
+            for btn, fn in ((left_button, vote_left), (right_button, vote_right)):
+                btn.click(fn, inputs=[state], outputs=[*pair_outputs, tally], concurrency_id="reconstruct",
+                          api_name=fn.__name__)
+    demo.queue(default_concurrency_limit=concurrency, max_size=64)
+    demo.aonet_work_dir = work  # for tests and cleanup
+    return demo
+
+
+def launch(demo: Any, *, host: str = "127.0.0.1", port: int | None = 7860, share: bool = False,
+           max_upload_mb: float = 20.0, block: bool = True) -> str:
+    """Serve a demo from `build_demo`; returns the local URL (when block=False, the server runs in a thread)."""
+    _, url, _ = demo.launch(server_name=host, server_port=port, share=share, max_file_size=f"{max_upload_mb:g}mb",
+                            show_error=True, prevent_thread_lock=not block, quiet=not block,
+                            allowed_paths=[str(getattr(demo, "aonet_work_dir", tempfile.gettempdir()))])
+    return url

@@ -1,0 +1,202 @@
+"""The Gradio demo: served on 127.0.0.1 and driven through gradio_client; attention overlays; the vote book."""
+
+from __future__ import annotations
+
+import csv
+import socket
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from PIL import Image
+
+import aonet
+from aonet.config import get_config
+from aonet.demo import VoteBook, attention_overlay, build_demo, heat_overlay, launch
+from aonet.reconstruct import Reconstructor
+
+FAST = {"resolution0": 8, "upsampling_steps": 1}
+
+
+def photo(colour=(200, 30, 30)) -> np.ndarray:
+    a = np.full((120, 100, 3), 255, np.uint8)
+    a[20:100, 30:70] = colour
+    return a
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    out = {}
+    for name, preset in (("plain", "tiny"), ("attn", "tiny+attn12")):
+        torch.manual_seed(0)
+        model = aonet.build_model(preset)
+        if name == "attn":
+            for block in model.encoder.attention.values():
+                block.gamma.data.fill_(0.5)
+        aonet.save_model(model, root / name, config=get_config(preset))
+        out[name] = root / name
+    return out
+
+
+@pytest.fixture(scope="module")
+def server(runs, tmp_path_factory):
+    from gradio_client import Client
+
+    root = tmp_path_factory.mktemp("demo")
+    examples = []
+    for i, colour in enumerate(((200, 30, 30), (30, 30, 200))):
+        examples.append(root / f"example{i}.png")
+        Image.fromarray(photo(colour)).save(examples[-1])
+    a = Reconstructor.from_run(runs["plain"], device="cpu", extract=FAST)
+    b = Reconstructor.from_run(runs["attn"], device="cpu", extract=FAST)
+    demo = build_demo(a, compare=b, labels=("no attention", "attention 1-2"), examples=examples,
+                      votes_path=root / "votes.csv", max_upload_mb=0.05, work_dir=root / "work")
+    url = launch(demo, host="127.0.0.1", port=free_port(), block=False, max_upload_mb=5)
+    try:
+        yield Client(url, verbose=False), root
+    finally:
+        demo.close()
+
+
+def test_reconstruct_endpoint_returns_meshes(server, tmp_path):
+    from gradio_client import handle_file
+
+    client, _ = server
+    Image.fromarray(photo()).save(tmp_path / "chair.png")
+    view, download, view_b, download_b, framed, overlay, details = client.predict(
+        handle_file(str(tmp_path / "chair.png")), "auto", api_name="/reconstruct")
+    for path in (view, download, view_b, download_b):
+        assert len(trimesh.load(path, force="mesh").faces) > 0
+    assert view.endswith(".glb") and download.endswith(".obj")
+    assert np.asarray(Image.open(framed)).shape[:2] == (64, 64)
+    assert np.asarray(Image.open(overlay)).shape[:2] == (64, 128)  # two attention blocks side by side
+    assert "no attention" in details and "attention 1-2" in details and "encode" in details
+
+
+def test_errors_are_reported_and_the_app_keeps_serving(server, tmp_path):
+    from gradio_client import handle_file
+
+    client, _ = server
+    (tmp_path / "broken.png").write_bytes(b"definitely not a png")
+    with pytest.raises(Exception, match=r"broken\.png: not an image"):
+        client.predict(handle_file(str(tmp_path / "broken.png")), "auto", api_name="/reconstruct")
+    big = np.random.default_rng(0).integers(0, 256, (200, 200, 3), dtype=np.uint8)
+    Image.fromarray(big).save(tmp_path / "big.png")  # ~120 kB > the 0.05 MB limit of this demo
+    with pytest.raises(Exception, match="upload limit"):
+        client.predict(handle_file(str(tmp_path / "big.png")), "auto", api_name="/reconstruct")
+    Image.fromarray(photo()).save(tmp_path / "ok.png")
+    view = client.predict(handle_file(str(tmp_path / "ok.png")), "auto", api_name="/reconstruct")[0]
+    assert len(trimesh.load(view, force="mesh").faces) > 0
+
+
+def test_user_study_one_vote_per_pair(server):
+    from gradio_client import Client
+
+    client, root = server
+    # gr.State lives on the server, per session: a Client keeps one session across calls
+    image, left, right, status = client.predict(api_name="/next_pair")
+    assert "Pair 1 of 2" in status and Image.open(image).size == (100, 120)
+    assert len(trimesh.load(left, force="mesh").faces) > 0 and len(trimesh.load(right, force="mesh").faces) > 0
+    *_, status, tally = client.predict(api_name="/vote_left")
+    assert "Pair 2 of 2" in status and "1 vote(s)" in tally
+    *_, status, tally = client.predict(api_name="/vote_right")
+    assert "all 2 pairs" in status and "2 vote(s)" in tally
+    with pytest.raises(Exception, match="No pair to vote on"):
+        client.predict(api_name="/vote_left")
+    rows = list(csv.DictReader(open(root / "votes.csv")))
+    assert len(rows) == 2 and rows[0]["pair"] != rows[1]["pair"] and rows[0]["session"] == rows[1]["session"]
+    assert {rows[0]["left"], rows[0]["right"]} == {"no attention", "attention 1-2"}
+    assert rows[0]["choice"] == rows[0]["left"] and rows[1]["choice"] == rows[1]["right"]
+    # a new session may vote again
+    other = Client(client.src, verbose=False)
+    assert "Pair 1 of 2" in other.predict(api_name="/next_pair")[3]
+    other.predict(api_name="/vote_left")
+    rows = list(csv.DictReader(open(root / "votes.csv")))
+    assert len(rows) == 3 and rows[2]["session"] != rows[0]["session"]
+
+
+def test_attention_overlay(runs):
+    model = aonet.load_model(runs["attn"])
+    image = torch.rand(3, 64, 64)
+    out = attention_overlay(model, image)
+    assert out.shape == (64, 128, 3) and out.dtype == np.uint8
+    assert attention_overlay(aonet.load_model(runs["plain"]), image) is None
+    heat = heat_overlay(np.zeros((4, 4, 3)), np.linspace(0, 1, 16).reshape(4, 4))
+    assert heat[0, 0].sum() < heat[-1, -1].sum()
+
+
+def test_vote_book(tmp_path):
+    book = VoteBook(tmp_path / "v" / "votes.csv")
+    assert book.tally() == {} and book.tally_markdown() == "No votes yet."
+    book.append("s1", "a.png", "A", "B", "A")
+    book.append("s1", "b.png", "B", "A", "A")
+    book.append("s2", "a.png", "A", "B", "B")
+    assert book.tally() == {"A": 2, "B": 1}
+    assert "| A | 2 | 67% |" in book.tally_markdown()
+
+
+BROWSER_JS = r"""
+const { chromium } = require(process.env.PLAYWRIGHT_CORE || 'playwright-core');
+(async () => {
+  const [url, image, shot] = process.argv.slice(2);
+  const browser = await chromium.launch({ executablePath: process.env.CHROMIUM || '/usr/bin/chromium', headless: true,
+    args: ['--no-sandbox', '--disable-gpu', '--enable-unsafe-swiftshader', '--disable-background-networking',
+           '--disable-component-update', '--disable-sync', '--no-first-run'] });
+  const page = await browser.newPage({ viewport: { width: 1400, height: 1000 } });
+  await page.goto(url, { waitUntil: 'load', timeout: 120000 });
+  await page.getByRole('button', { name: 'Reconstruct', exact: true }).waitFor({ timeout: 120000 });
+  await page.locator('input[type=file]').first().setInputFiles(image);
+  await page.waitForTimeout(1500);
+  await page.getByRole('button', { name: 'Reconstruct', exact: true }).click();
+  await page.waitForFunction(() => document.body.innerText.includes('faces,'), null, { timeout: 180000 });
+  await page.waitForTimeout(4000);  // let the WebGL viewers draw
+  await page.screenshot({ path: shot, fullPage: true });
+  console.log(JSON.stringify({ canvases: await page.locator('canvas').count(),
+                               text: (await page.innerText('body')).slice(0, 4000) }));
+  await browser.close();
+})().catch((e) => { console.error(e); process.exit(1); });
+"""
+
+
+@pytest.mark.slow
+def test_browser_screenshot(runs, tmp_path):
+    """Headless Chromium loads the demo, uploads an image, reconstructs, and saves a screenshot.
+
+    Needs Debian's chromium, node and the npm package playwright-core (set PLAYWRIGHT_CORE to its folder if it
+    is not installed where node finds it). The screenshot is left at $AONET_SCREENSHOT (or tmp_path).
+    """
+    import json
+    import os
+    import shutil
+    import subprocess
+
+    if not (shutil.which("node") and os.path.exists(os.environ.get("CHROMIUM", "/usr/bin/chromium"))):
+        pytest.skip("needs node and chromium")
+    script = tmp_path / "drive.js"
+    script.write_text(BROWSER_JS)
+    Image.fromarray(photo()).save(tmp_path / "photo.png")
+    a = Reconstructor.from_run(os.environ.get("AONET_DEMO_RUN", runs["plain"]), device="cpu")
+    b = Reconstructor.from_run(os.environ.get("AONET_DEMO_COMPARE", runs["attn"]), device="cpu")
+    demo = build_demo(a, compare=b, labels=("no attention", "attention 1-2"), votes_path=tmp_path / "votes.csv",
+                      work_dir=tmp_path / "work")
+    url = launch(demo, host="127.0.0.1", port=free_port(), block=False)
+    shot = os.environ.get("AONET_SCREENSHOT", str(tmp_path / "demo.png"))
+    try:
+        proc = subprocess.run(["node", str(script), url, os.environ.get("AONET_DEMO_IMAGE", str(tmp_path / "photo.png")),
+                               shot], capture_output=True, text=True, timeout=300)
+    finally:
+        demo.close()
+    if "Cannot find module" in proc.stderr:
+        pytest.skip("npm package playwright-core not found (set PLAYWRIGHT_CORE)")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    page = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert page["canvases"] >= 2 and "no attention" in page["text"] and "faces" in page["text"]
+    assert os.path.getsize(shot) > 10_000
