@@ -19,6 +19,7 @@ from typing import Any, Literal
 import torch
 import trimesh
 
+from aonet.device import select_device, synchronize
 from aonet.errors import AonetError
 from aonet.images import (
     DEFAULT_FOREGROUND_RATIO,
@@ -33,43 +34,6 @@ log = logging.getLogger(__name__)
 
 SINGLE = "default"
 """Key of the only model of a single-run Reconstructor."""
-
-
-def select_device(device: str | torch.device | None = None) -> torch.device:
-    """The torch device to run on: None / "auto" picks cuda, then mps, then cpu, and logs the choice.
-
-    Raises:
-        AonetError: an explicitly requested device that is not available (no silent fallback to the CPU).
-    """
-    if device is None or str(device) == "auto":
-        if torch.cuda.is_available():
-            chosen, why = torch.device("cuda"), torch.cuda.get_device_name(0)
-        elif getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-            chosen, why = torch.device("mps"), "Apple GPU"
-        else:
-            chosen, why = torch.device("cpu"), f"no CUDA or MPS device; {torch.get_num_threads()} threads"
-        log.info("aonet: using device %s (%s)", chosen, why)
-        return chosen
-    try:
-        chosen = torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise AonetError(f"unknown device {device!r} ({exc})") from None
-    if chosen.type == "cuda" and not torch.cuda.is_available():
-        raise AonetError(f"device {device!r} requested but CUDA is not available (use --device cpu explicitly)")
-    if chosen.type == "cuda" and chosen.index is not None and chosen.index >= torch.cuda.device_count():
-        raise AonetError(f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
-    if chosen.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
-        raise AonetError(f"device {device!r} requested but MPS is not available")
-    log.info("aonet: using device %s (requested)", chosen)
-    return chosen
-
-
-def _sync(device: torch.device) -> None:
-    """Wait for queued GPU work so stage timings are real."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-    elif device.type == "mps":
-        torch.mps.synchronize()
 
 
 @dataclass
@@ -395,20 +359,20 @@ class Reconstructor:
             for i in order:
                 results[i] = AonetError(f"{prepared[i][1].name}: {exc}")
             return results  # type: ignore[return-value]
-        _sync(self.device)
+        synchronize(self.device)
         route_s = (time.perf_counter() - t0) / len(order)
         for key in dict.fromkeys(r.model for r in routes):
             members = [j for j, r in enumerate(routes) if r.model == key]
             t0 = time.perf_counter()
             codes = self.encode(batch[members], key)
-            _sync(self.device)
+            synchronize(self.device)
             encode_s = (time.perf_counter() - t0) / len(members)
             for j, code in zip(members, codes, strict=True):
                 i = order[j]
                 tensor, info, prepare_s = prepared[i]
                 t0 = time.perf_counter()
                 mesh, stats = self.extract_mesh(code, key)
-                _sync(self.device)
+                synchronize(self.device)
                 extract_s = time.perf_counter() - t0
                 sec = stats.get("seconds", {})
                 timings = {"prepare": prepare_s, "route": route_s if self.router is not None else 0.0,

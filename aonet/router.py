@@ -227,7 +227,7 @@ def train_router(
         width, blocks, img_size: architecture of a from-scratch router (the defaults are a small ResNet for
             CPUs; width=64, blocks=(2,2,2,2), img_size=224 is ResNet-18 at ONet's input size).
         steps, batch_size, lr, weight_decay: Adam on cross-entropy; training images are random views.
-        device: see `aonet.reconstruct.select_device`.
+        device: see `aonet.device.select_device`.
 
     Returns:
         RouterReport on the test split (also stored in router.json under "metrics").
@@ -236,7 +236,7 @@ def train_router(
     from tqdm import tqdm
 
     from aonet.data import ShapeNetDataset
-    from aonet.reconstruct import select_device
+    from aonet.device import select_device
 
     dev = select_device(device)
     torch.manual_seed(seed)

@@ -13,7 +13,8 @@ from aonet.cli import main
 from aonet.config import get_config
 from aonet.ensemble import load_manifest, write_manifest
 from aonet.errors import AonetError
-from aonet.reconstruct import Reconstructor, expand_inputs, export_mesh, select_device
+from aonet.device import select_device
+from aonet.reconstruct import Reconstructor, expand_inputs, export_mesh
 from aonet.router import Router, RouterConfig, load_router, save_router
 
 FAST = {"resolution0": 8, "upsampling_steps": 1}

@@ -1,0 +1,137 @@
+"""`aonet train` (one model; DDP under `torchrun`) `aonet experiment` (the paper's grid) and
+`aonet quickstart` (data -> two models -> report, on a CPU)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train an occupancy network on a dataset in ONet's layout",
+        description="Train an occupancy network. Under torchrun (e.g. `torchrun --nproc_per_node 4 -m aonet train "
+        "...`) every process trains a shard of the global batch (train.batch_size) with DDP.",
+    )
+    p.add_argument("--preset", help="preset(s) joined by '+', e.g. onet, paper+attn12, tiny (default onet; "
+                   "with --resume, the run's own config)")
+    p.add_argument("--data", help="dataset root (sets data.root)")
+    p.add_argument("--out", required=True, help="run directory to write")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.safetensors")
+    p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps in total")
+    p.add_argument("--max-time", type=float, help="stop after this many seconds of this invocation")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config overrides, e.g. train.lr=1e-3 train.amp=bf16 data.workers=2")
+    p.add_argument("--threads", type=int, help="torch CPU threads per process (default: torch's choice)")
+    p.add_argument("--channels-last", action="store_true", help="channels-last encoder (faster with bf16 on CPU)")
+    p.add_argument("--no-sync-bn", action="store_true", help="under DDP, keep per-process BatchNorm statistics")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_train)
+    register_experiment(subparsers)
+    register_quickstart(subparsers)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import torch
+
+    from aonet.checkpoint import load_checkpoint
+    from aonet.config import apply_overrides, get_config
+    from aonet.train import LATEST, setup_logging, train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    latest = Path(args.out) / LATEST
+    if args.resume and args.preset is None and latest.is_file():
+        cfg = load_checkpoint(latest).config
+    else:
+        cfg = get_config(args.preset or "onet")
+    if args.data:
+        cfg.data.root = args.data
+    apply_overrides(cfg, args.set)
+    setup_logging()
+    run_dir = train(
+        cfg, args.out, resume=args.resume, max_steps=args.max_steps, max_time=args.max_time,
+        progress=not args.no_progress, sync_bn=not args.no_sync_bn, channels_last=args.channels_last,
+    )
+    print(f"run directory: {run_dir}")
+    return 0
+
+
+def register_experiment(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "experiment",
+        help="the paper's per-category x variant grid: train, generate, evaluate; tables and ensemble manifest",
+    )
+    p.add_argument("--data", required=True, help="dataset root (train/val/test lists)")
+    p.add_argument("--out", required=True, help="experiment folder (resumable)")
+    p.add_argument("--categories", help="comma-separated names or synsets (default: all in the dataset)")
+    p.add_argument("--variants", default="none,attn12,attn34", help="variants the ensemble chooses from")
+    p.add_argument("--extra-variants", default="", help="per-category ablations, e.g. attn1234,adain")
+    p.add_argument("--all-class", action="store_true", help="also one all-class model per variant")
+    p.add_argument("--preset", default="onet", help="training preset: onet, paper, tiny, ...")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for every run")
+    p.add_argument("--max-steps", type=int, help="train.max_steps of every run")
+    p.add_argument("--limit", type=int, help="test shapes per category")
+    p.add_argument("--resolution0", type=int, default=32, help="mesh extraction base resolution")
+    p.add_argument("--upsampling-steps", type=int, default=2, help="MISE upsampling steps")
+    p.add_argument("--router", help="trained router run to put in the ensemble manifest")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run_experiment_cmd)
+
+
+def run_experiment_cmd(args: argparse.Namespace) -> int:
+    import torch
+
+    from aonet.experiment import run_experiment
+    from aonet.generate import GenerateOptions
+    from aonet.train import setup_logging
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    setup_logging()
+    split = lambda s: [x.strip() for x in (s or "").split(",") if x.strip()]  # noqa: E731
+    result = run_experiment(
+        args.data, args.out, categories=split(args.categories) or None, variants=split(args.variants),
+        extra_variants=split(args.extra_variants), all_class=args.all_class, preset=args.preset,
+        overrides=args.set, max_steps=args.max_steps, limit=args.limit, router=args.router,
+        generate_options=GenerateOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps),
+        progress=not args.no_progress,
+    )
+    print(f"selected variants: {result['selected']}")
+    print(f"tables: {', '.join(t['md'] for t in result['tables'].values())}")
+    print(f"ensemble manifest: {result['ensemble']}")
+    return 0
+
+
+def register_quickstart(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "quickstart", help="build a small synthetic set, train two small models, reconstruct, evaluate, report"
+    )
+    p.add_argument("--out", default="quickstart", help="output folder (default: ./quickstart)")
+    p.add_argument("--fast", action="store_true", help="a seconds-long smoke run (meaningless numbers)")
+    p.add_argument("--train-seconds", type=float, help="time limit per model (default 240)")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run_quickstart_cmd)
+
+
+def run_quickstart_cmd(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    import torch
+
+    from aonet.quickstart import FAST, QuickstartSettings, run_quickstart
+    from aonet.train import setup_logging
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    setup_logging()
+    settings = FAST if args.fast else QuickstartSettings()
+    if args.train_seconds is not None:
+        settings = dataclasses.replace(settings, train_seconds=args.train_seconds)
+    page = run_quickstart(args.out, settings, progress=not args.no_progress)
+    print(f"report: {page}")
+    return 0

@@ -1,0 +1,335 @@
+"""The paper's experiment grid: per category x variant, train -> generate -> evaluate on test; tables; ensemble.
+
+For every category and every variant (none / attn12 / attn34 by default) a model is trained on that category
+alone, its test meshes are generated and scored. Per category the variant with the best *validation* score
+(the network's IoU at tau on the val points at its best checkpoint, logged by `aonet.train`; never the test
+split) joins the ensemble. Optional extra per-category variants (attn1234, adain) and one all-class model per
+variant feed the ablation table. Writes, under `out_dir`:
+
+    runs/<category>/<variant>/, runs/all/<variant>/   training runs (aonet.train)
+    gen/<cell>/, eval/<cell>/                         aonet.generate / aonet.evaluate outputs on test
+    cells/<cell>.json                                 a finished cell's results (finished cells are skipped)
+    table1.{md,csv}  ours (ensemble) beside the published 3D-R2N2 / Pix2Mesh / ONet / Salvi et al. numbers
+    table2.{md,csv}  category x variant, with the selected variant per category
+    table3.{md,csv}  ablations (extra variants, all-class models) against the published ablation numbers
+    ensemble.json    manifest {categories: {name: run_dir}} for `aonet.reconstruct` (add a router for >1 class)
+    experiment.json  everything above as data
+Interrupted experiments resume where they stopped (training resumes from its latest checkpoint).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from aonet.errors import AonetError
+
+log = logging.getLogger("aonet.experiment")
+
+#: published numbers (paper Tables I-II, ONet's paper and README), shipped with the package
+PAPER_TABLES = Path(__file__).resolve().parent / "resources" / "paper_tables.csv"
+#: published ablation IoUs (paper Table III; REFERENCE §6): mean IoU over the 13 classes
+PUBLISHED_ABLATIONS = {
+    "adain (per category)": 0.579,
+    "all-class attn12": 0.574,
+    "all-class attn34": 0.587,
+    "all-class attn1234": 0.567,
+}
+#: paper Table II method names for our variants
+TABLE2_METHODS = {"none": "per-category no-attn", "attn12": "per-category attn 1-2", "attn34": "per-category attn 3-4"}
+METRIC_KEYS = ("iou", "chamfer_l1_x10", "chamfer_l1", "normal_consistency", "fscore")
+
+
+def read_published(path: str | os.PathLike | None = None) -> list[dict[str, Any]]:
+    """Rows of the published-numbers table (source, method, category, iou, chamfer_l1, chamfer_unit,
+    normal_consistency): `aonet/resources/paper_tables.csv` unless another file is given."""
+    p = Path(path) if path else PAPER_TABLES
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: published-numbers table not found")
+    with p.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _cell_name(category: str, variant: str) -> str:
+    return f"{category}__{variant}"
+
+
+def _val_score(run_dir: Path) -> float:
+    """The network's val IoU at the run's best checkpoint (the selection criterion)."""
+    from aonet.train import read_log
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    vals = [e for e in read_log(run_dir, "val") if e["step"] == summary["best_step"]]
+    return float(vals[-1]["val_iou"]) if vals else float("nan")
+
+
+def run_cell(
+    *,
+    out_dir: Path,
+    data_root: str,
+    category: str,
+    train_categories: Sequence[str],
+    eval_categories: Sequence[str],
+    variant: str,
+    preset: str,
+    overrides: Sequence[str],
+    max_steps: int | None,
+    generate_options: Any,
+    limit: int | None,
+    progress: bool,
+) -> dict[str, Any]:
+    """Train (or resume), generate on test and evaluate one cell; cached in cells/<cell>.json."""
+    from aonet.config import apply_overrides, get_config
+    from aonet.evaluate import evaluate
+    from aonet.generate import generate
+    from aonet.train import train
+
+    name = _cell_name(category, variant)
+    cell_file = out_dir / "cells" / f"{name}.json"
+    if cell_file.is_file():
+        return json.loads(cell_file.read_text())
+    run_dir = out_dir / "runs" / category / variant
+    cfg = apply_overrides(get_config(f"{preset}+{variant}"), overrides)
+    cfg.data.root = str(data_root)
+    cfg.data.categories = tuple(train_categories)
+    if max_steps is not None:
+        cfg.train.max_steps = max_steps
+    log.info(f"[{name}] training ({cfg.name}) -> {run_dir}")
+    train(cfg, run_dir, resume=True, progress=progress)
+    log.info(f"[{name}] generating and evaluating the test split")
+    gen_dir = out_dir / "gen" / name
+    generate(run_dir, data_root, "test", gen_dir, categories=list(eval_categories), options=generate_options,
+             limit=limit, progress=progress)
+    summary = evaluate(gen_dir, data_root, "test", out_dir / "eval" / name, categories=list(eval_categories),
+                       limit=limit, progress=progress)
+    result = {
+        "cell": name, "category": category, "variant": variant, "run_dir": str(run_dir),
+        "val_iou": _val_score(run_dir), "test": summary["categories"], "test_mean": summary["mean"],
+    }
+    from aonet.checkpoint import atomic_write_json
+
+    atomic_write_json(cell_file, result)
+    return result
+
+
+def run_experiment(
+    data_root: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    categories: Sequence[str] | None = None,
+    variants: Sequence[str] = ("none", "attn12", "attn34"),
+    extra_variants: Sequence[str] = (),
+    all_class: bool = False,
+    preset: str = "onet",
+    overrides: Sequence[str] = (),
+    max_steps: int | None = None,
+    generate_options: Any = None,
+    limit: int | None = None,
+    router: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run (or resume) the grid and write the tables and the ensemble manifest (layout in the module docstring).
+
+    Args:
+        data_root: dataset in ONet's layout with train/val/test lists.
+        out_dir: experiment folder.
+        categories: names or synsets (default: every category of the dataset).
+        variants: model variants the ensemble chooses from (presets composed as f"{preset}+{variant}").
+        extra_variants: per-category ablation variants (e.g. attn1234, adain), never selected.
+        all_class: also train one model per variant on all categories (the "specialisation" ablation).
+        preset: training preset (onet, paper, tiny, ...). overrides: `section.field=value` strings.
+        max_steps: override train.max_steps of every run.
+        generate_options: `aonet.generate.GenerateOptions` (default: ONet's).
+        limit: test shapes per category (None = all).
+        router: a trained router run folder to put in the manifest (needed by the reconstructor for >1 class).
+
+    Returns:
+        {"cells": [...], "selected": {category: variant}, "ensemble": {...}, "tables": {...paths}}.
+    """
+    from aonet.config import VARIANTS
+    from aonet.data import ShapeNetDataset
+
+    data_root = str(data_root)
+    out = Path(out_dir)
+    for v in (*variants, *extra_variants):
+        if v not in VARIANTS:
+            raise AonetError(f"unknown variant {v!r}; choose from {', '.join(VARIANTS)}")
+    if not variants:
+        raise AonetError("no variants to compare")
+    probe = ShapeNetDataset(data_root, "test", list(categories) if categories else None, n_points=1)
+    synsets = probe.categories
+    names = probe.category_names
+    out.mkdir(parents=True, exist_ok=True)
+    common = dict(out_dir=out, data_root=data_root, preset=preset, overrides=list(overrides), max_steps=max_steps,
+                  generate_options=generate_options, limit=limit, progress=progress)
+    cells = []
+    for synset in synsets:
+        for variant in (*variants, *extra_variants):
+            cells.append(run_cell(category=names[synset], train_categories=[synset], eval_categories=[synset],
+                                  variant=variant, **common))
+    all_cells = []
+    if all_class:
+        for variant in variants if "attn1234" not in extra_variants else (*variants, "attn1234"):
+            all_cells.append(run_cell(category="all", train_categories=synsets, eval_categories=synsets,
+                                      variant=variant, **common))
+
+    # ---- selection on validation, per category
+    selected: dict[str, dict[str, Any]] = {}
+    for synset in synsets:
+        options = [c for c in cells if c["category"] == names[synset] and c["variant"] in variants]
+        best = max(options, key=lambda c: (c["val_iou"] if c["val_iou"] == c["val_iou"] else -1.0))
+        selected[synset] = best
+    from aonet.ensemble import write_manifest
+
+    manifest = write_manifest(
+        out / "ensemble.json",
+        {names[s]: os.path.relpath(c["run_dir"], out) for s, c in selected.items()},
+        router=os.path.relpath(router, out) if router else None,
+        fallback=os.path.relpath(all_cells[0]["run_dir"], out) if all_cells else None,
+    )
+    published = read_published()
+    tables = {
+        "table1": _write_table1(out, synsets, names, selected, published),
+        "table2": _write_table2(out, synsets, names, cells, variants, selected, published),
+        "table3": _write_table3(out, synsets, names, cells, all_cells, selected, extra_variants),
+    }
+    result = {"cells": cells, "all_class": all_cells,
+              "selected": {names[s]: c["variant"] for s, c in selected.items()},
+              "ensemble": str(manifest), "tables": tables}
+    from aonet.checkpoint import atomic_write_json
+
+    atomic_write_json(out / "experiment.json", result)
+    return result
+
+
+# ------------------------------------------------------------------------------------------------ tables
+
+
+def _cell(estimate: dict[str, Any] | None, digits: int = 3) -> str:
+    if not estimate or estimate.get("mean") is None or estimate["mean"] != estimate["mean"]:
+        return "–"
+    text = f"{estimate['mean']:.{digits}f}"
+    if estimate.get("ci"):
+        text += f" [{estimate['ci'][0]:.{digits}f}, {estimate['ci'][1]:.{digits}f}]"
+    return text
+
+
+def _mean(values: list[float]) -> float:
+    values = [v for v in values if v == v]
+    return sum(values) / len(values) if values else float("nan")
+
+
+def _write(out: Path, stem: str, title: str, header: list[str], rows: list[list[str]], notes: list[str],
+           csv_header: list[str], csv_rows: list[list[Any]]) -> dict[str, str]:
+    md = [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]
+    md += ["| " + " | ".join(r) + " |" for r in rows]
+    md += ["", *notes]
+    (out / f"{stem}.md").write_text("\n".join(md) + "\n")
+    with (out / f"{stem}.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(csv_header)
+        w.writerows(csv_rows)
+    return {"md": str(out / f"{stem}.md"), "csv": str(out / f"{stem}.csv")}
+
+
+_UNITS = ("Ours: IoU of the extracted mesh on the GT occupancy points; Chamfer-L1 ×10 (ONet's table unit: "
+          "10 × mean nearest-neighbour distance, normalised frame with longest bbox side 1); NC = normal "
+          "consistency; F@1% = F-score at 1% of the unit cube side. Cells: mean [95% bootstrap interval].")
+
+
+def _write_table1(out, synsets, names, selected, published) -> dict[str, str]:
+    methods = ["3D-R2N2", "Pix2Mesh", "ONet", "Salvi2020-ensemble"]
+    pub = {(r["method"], r["category"]): r for r in published if r["source"] == "paper Table I"}
+    header = ["category"] + [f"{m} IoU / CD / NC (published, not re-run)" for m in methods] + \
+        ["ours: variant", "ours IoU", "ours Chamfer-L1 ×10", "ours NC", "ours F@1%"]
+    rows, csv_rows = [], []
+    ours_means: dict[str, list[float]] = {k: [] for k in METRIC_KEYS}
+    for s in [*synsets, "mean"]:
+        label = names.get(s, s)
+        row = [label if s != "mean" else "**mean**"]
+        for m in methods:
+            r = pub.get((m, label))
+            row.append(f"{float(r['iou']):.3f} / {float(r['chamfer_l1']):.3f} / {float(r['normal_consistency']):.3f}"
+                       if r else "–")
+        if s == "mean":
+            est = {k: {"mean": _mean(v)} for k, v in ours_means.items()}
+            variant = ""
+        else:
+            cell = selected[s]
+            est = cell["test"].get(s, {})
+            variant = cell["variant"]
+            for k in METRIC_KEYS:
+                ours_means[k].append(est.get(k, {}).get("mean", float("nan")))
+        row += [variant] + [_cell(est.get(k)) for k in ("iou", "chamfer_l1_x10", "normal_consistency", "fscore")]
+        rows.append(row)
+        csv_rows.append([label, variant] + [est.get(k, {}).get("mean") for k in METRIC_KEYS]
+                        + [est.get(k, {}).get("ci") for k in METRIC_KEYS]
+                        + [pub.get((m, label), {}).get(f) for m in methods for f in ("iou", "chamfer_l1", "normal_consistency")])
+    notes = [
+        "Published columns are copied from the papers (paper Table I; `aonet/resources/paper_tables.csv`): **published, "
+        "not re-run**, on real ShapeNet. Their Chamfer-L1 is ×10 for 3D-R2N2 / Pix2Mesh / ONet; the Salvi et al. "
+        "column is as printed in their paper (unit unclear, apparently raw).",
+        "Ours: the per-category variant chosen on the validation split, evaluated on this dataset's test split "
+        "(if it is synthetic, the numbers are not comparable with the published ones).",
+        _UNITS,
+    ]
+    csv_header = ["category", "variant", *[f"ours_{k}" for k in METRIC_KEYS], *[f"ours_{k}_ci" for k in METRIC_KEYS],
+                  *[f"published_{m}_{f}" for m in methods for f in ("iou", "chamfer_l1", "nc")]]
+    return _write(out, "table1", "Table I — single-image reconstruction, ours vs published", header, rows, notes,
+                  csv_header, csv_rows)
+
+
+def _write_table2(out, synsets, names, cells, variants, selected, published) -> dict[str, str]:
+    pub = {(r["method"], r["category"]): r for r in published if r["source"] == "paper Table II"}
+    header = ["category", "variant", "val IoU (selection)", "test IoU", "Chamfer-L1 ×10", "NC", "F@1%",
+              "published IoU (paper Table II, not re-run)"]
+    rows, csv_rows = [], []
+    for s in synsets:
+        for c in cells:
+            if c["category"] != names[s] or c["variant"] not in variants:
+                continue
+            est = c["test"].get(s, {})
+            chosen = selected[s]["cell"] == c["cell"]
+            p = pub.get((TABLE2_METHODS.get(c["variant"], ""), names[s]))
+            rows.append([names[s], c["variant"] + (" ✓" if chosen else ""), f"{c['val_iou']:.3f}"]
+                        + [_cell(est.get(k)) for k in ("iou", "chamfer_l1_x10", "normal_consistency", "fscore")]
+                        + [f"{float(p['iou']):.3f}" if p else "–"])
+            csv_rows.append([names[s], c["variant"], chosen, c["val_iou"]] + [est.get(k, {}).get("mean") for k in METRIC_KEYS]
+                            + [est.get(k, {}).get("ci") for k in METRIC_KEYS] + [p["iou"] if p else None])
+    for v in variants:
+        vals = [c["test"].get(s, {}).get("iou", {}).get("mean", float("nan"))
+                for s in synsets for c in cells if c["category"] == names[s] and c["variant"] == v]
+        p = pub.get((TABLE2_METHODS.get(v, ""), "mean"))
+        rows.append(["**mean**", v, "", f"{_mean(vals):.3f}", "", "", "", f"{float(p['iou']):.3f}" if p else "–"])
+    notes = ["✓ = chosen for the ensemble by the validation IoU (never by test).", _UNITS]
+    csv_header = ["category", "variant", "selected", "val_iou", *METRIC_KEYS, *[f"{k}_ci" for k in METRIC_KEYS],
+                  "published_iou"]
+    return _write(out, "table2", "Table II — per-category models by variant", header, rows, notes, csv_header, csv_rows)
+
+
+def _write_table3(out, synsets, names, cells, all_cells, selected, extra_variants) -> dict[str, str]:
+    header = ["model", "mean IoU", "mean Chamfer-L1 ×10", "mean NC", "published IoU (paper Table III, not re-run)"]
+    rows, csv_rows = [], []
+
+    def add(label: str, ests: list[dict[str, Any]], published: float | None) -> None:
+        means = {k: _mean([e.get(k, {}).get("mean", float("nan")) for e in ests]) for k in METRIC_KEYS}
+        rows.append([label, f"{means['iou']:.3f}", f"{means['chamfer_l1_x10']:.3f}", f"{means['normal_consistency']:.3f}",
+                     f"{published:.3f}" if published is not None else "–"])
+        csv_rows.append([label, *[means[k] for k in METRIC_KEYS], published])
+
+    add("per-category ensemble (selected on val)", [selected[s]["test"].get(s, {}) for s in synsets], 0.600)
+    for v in extra_variants:
+        ests = [c["test"].get(s, {}) for s in synsets for c in cells if c["category"] == names[s] and c["variant"] == v]
+        add(f"{v} (per category)", ests, PUBLISHED_ABLATIONS.get(f"{v} (per category)"))
+    for c in all_cells:
+        add(f"all-class {c['variant']}", [c["test"].get(s, {}) for s in synsets],
+            PUBLISHED_ABLATIONS.get(f"all-class {c['variant']}"))
+    notes = ["Means are unweighted over categories. Published: Salvi et al. Table III (ensemble: Table I), "
+             "real ShapeNet, not re-run.", _UNITS]
+    return _write(out, "table3", "Table III — ablations", header, rows, notes,
+                  ["model", *[f"mean_{k}" for k in METRIC_KEYS], "published_iou"], csv_rows)

@@ -1,0 +1,340 @@
+"""Training loop on a tiny synthetic set: learning, best-checkpoint selection, exact kill-and-resume, DDP
+(2 gloo processes) against a single process, the NaN guard, and config errors. Tiny preset, CPU, ~1 minute."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from aonet.checkpoint import load_checkpoint, load_model
+from aonet.config import get_config
+from aonet.errors import AonetError
+from aonet.train import (
+    LATEST,
+    StepBatchSampler,
+    TrainingDiverged,
+    _ValItems,
+    occupancy_loss,
+    read_log,
+    step_indices,
+    train,
+    validate,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def tiny_data(tmp_path_factory) -> Path:
+    """2 categories x 4 synthetic shapes (2 train / 1 val / 1 test each), 4 views of 64 px, 5k points."""
+    from aonet.data import build_synthetic
+
+    root = tmp_path_factory.mktemp("tiny_data")
+    build_synthetic(root, ["chair", "table"], 4, n_views=4, img_size=64, n_points=5000, n_surface=2000, progress=False)
+    return root
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One thread in every process: bit-exact comparisons need the same reduction order in each, and on a
+    shared 2-core machine more threads than free cores makes oneDNN/OpenMP many times slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny_cfg(root: Path, **train):
+    cfg = get_config("tiny")
+    cfg.data.root = str(root)
+    for key, value in train.items():
+        setattr(cfg.train, key, value)
+    return cfg
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
+    return env
+
+
+def _weights(path: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(path).model_state
+
+
+# ------------------------------------------------------------------------------------------------ units
+
+
+def test_loss_is_sum_over_points_mean_over_batch():
+    logits = torch.tensor([[0.0, 2.0, -1.0], [1.0, 1.0, 1.0]])
+    occ = torch.tensor([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]])
+    naive = sum(
+        sum(-(o * torch.log(torch.sigmoid(x)) + (1 - o) * torch.log(1 - torch.sigmoid(x))) for x, o in zip(lr, orow, strict=True))
+        for lr, orow in zip(logits, occ, strict=True)
+    ) / 2
+    assert torch.allclose(occupancy_loss(logits, occ), naive, atol=1e-6)
+
+
+def test_data_order_is_a_pure_function_of_seed_and_step():
+    n, b = 5, 4
+    stream = [i for s in range(5) for _, i in step_indices(n, b, seed=3, step=s)]
+    for e in range(4):  # every epoch is a permutation of range(n)
+        assert sorted(stream[e * n : (e + 1) * n]) == list(range(n))
+    assert step_indices(n, b, 3, 7) == step_indices(n, b, 3, 7)
+    assert step_indices(n, b, 3, 1) != step_indices(n, b, 4, 1)
+    # resuming at step 2 yields what the full sampler yields from step 2; the ranks' shares make the global batch
+    full = list(StepBatchSampler(n, b, 3, 0, 6))
+    assert list(StepBatchSampler(n, b, 3, 2, 6)) == full[2:]
+    shards = [list(StepBatchSampler(n, b, 3, 0, 6, rank=r, world=2)) for r in range(2)]
+    assert [x + y for x, y in zip(*shards, strict=True)] == full
+    with pytest.raises(AonetError, match="divisible"):
+        StepBatchSampler(n, 3, 0, 0, 1, rank=0, world=2)
+
+
+# ------------------------------------------------------------------------------------------------ learning
+
+
+def test_loss_falls_val_iou_rises_and_best_checkpoint_is_best(tiny_data, tmp_path):
+    # on 4 training shapes, generalisation is not the question: validate on the training shapes (view 0)
+    cfg = tiny_cfg(tiny_data, max_steps=160, validate_every=40, log_every=20)
+    cfg.data.val_split = "train"
+    run = train(cfg, tmp_path / "run", progress=False)
+
+    losses = [e["loss"] for e in read_log(run, "train")]
+    assert len(losses) == 8
+    assert sum(losses[-2:]) / 2 < 0.5 * losses[0]
+    vals = read_log(run, "val")
+    assert [v["step"] for v in vals] == [40, 80, 120, 160]
+
+    # the untrained network (same seed) against the trained one, on the same validation items
+    from aonet.data import ShapeNetDataset
+    from aonet.models import build_model
+
+    val_ds = ShapeNetDataset(tiny_data, "train", img_size=64, n_points=512, random_view=False, with_points_iou=True)
+    items = torch.utils.data.DataLoader(_ValItems(val_ds, cfg.train.val_points, 0), batch_size=8)
+    torch.manual_seed(0)
+    untrained = validate(build_model(cfg.model), items)
+    best = max(vals, key=lambda v: v["val_iou"])
+    assert best["val_iou"] > untrained["iou_sum"] / untrained["n"] + 0.1
+    assert vals[-1]["val_iou"] > vals[0]["val_iou"]
+
+    # model.safetensors is the best by val IoU: re-validating it reproduces the best logged IoU
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["best_step"] == best["step"] and summary["best"] == pytest.approx(best["val_iou"])
+    again = validate(load_model(run), items)
+    assert again["iou_sum"] / again["n"] == pytest.approx(best["val_iou"], abs=1e-6)
+    assert json.loads((run / "config.json").read_text())["train"]["max_steps"] == 160
+    assert any((run / "tb").iterdir())  # TensorBoard events
+
+
+def test_select_on_loss_keeps_lowest_val_loss(tiny_data, tmp_path):
+    cfg = tiny_cfg(tiny_data, max_steps=60, validate_every=20, select_metric="loss")
+    run = train(cfg, tmp_path / "run", progress=False, tensorboard=False)
+    vals = read_log(run, "val")
+    best = min(vals, key=lambda v: v["val_loss"])
+    assert json.loads((run / "summary.json").read_text())["best_step"] == best["step"]
+
+
+# ------------------------------------------------------------------------------------------------ resume
+
+
+def test_sigkill_and_resume_ends_bit_identical(tiny_data, tmp_path):
+    steps = 150
+    args = ["--preset", "tiny", "--data", str(tiny_data), "--max-steps", str(steps), "--threads", "1",
+            "--no-progress", "--set", "train.checkpoint_every=20", "train.validate_every=40"]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "aonet", "train", "--out", str(killed), *args], cwd=REPO,
+                            env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    try:
+        while time.monotonic() < deadline:
+            if (killed / LATEST).is_file() and load_checkpoint(killed / LATEST).train_state["step"] >= 40:
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.05)
+        assert proc.poll() is None, "training finished before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.wait()
+    at_kill = load_checkpoint(killed / LATEST).train_state["step"]
+    assert 40 <= at_kill < steps
+
+    resumed = subprocess.run([sys.executable, "-m", "aonet", "train", "--out", str(killed), "--resume",
+                              "--max-steps", str(steps), "--threads", "1", "--no-progress"],
+                             cwd=REPO, env=_env(), capture_output=True, text=True, timeout=180)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming at step {at_kill}" in resumed.stderr
+
+    cfg = tiny_cfg(tiny_data, max_steps=steps, checkpoint_every=20, validate_every=40)
+    straight = train(cfg, tmp_path / "straight", progress=False, tensorboard=False)
+
+    a, b = _weights(killed / LATEST), _weights(straight / LATEST)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    best_a, best_b = load_model(killed).state_dict(), load_model(straight).state_dict()
+    assert all(torch.equal(best_a[k], best_b[k]) for k in best_a)
+    assert [e["step"] for e in read_log(killed)] == [e["step"] for e in read_log(straight)]
+    assert load_checkpoint(killed / LATEST).optimizer_state["state"][0]["step"] == steps
+
+
+def test_resume_extends_a_finished_run_and_checks_the_config(tiny_data, tmp_path):
+    cfg = tiny_cfg(tiny_data, max_steps=20, validate_every=10, checkpoint_every=10)
+    run = train(cfg, tmp_path / "run", progress=False, tensorboard=False)
+    with pytest.raises(AonetError, match="already holds a training run"):
+        train(cfg, run, progress=False)
+    cfg.train.lr = 5e-4
+    with pytest.raises(AonetError, match="train.lr"):
+        train(cfg, run, resume=True, progress=False)
+    cfg.train.lr = get_config("tiny").train.lr
+    train(cfg, run, resume=True, max_steps=30, progress=False, tensorboard=False)
+    assert load_checkpoint(run / LATEST).train_state["step"] == 30
+
+
+# ------------------------------------------------------------------------------------------------ DDP
+
+
+def test_ddp_two_gloo_processes_follow_the_single_process_curve(tiny_data, tmp_path):
+    """Same global batch (8 = 2 x 4). With BatchNorm statistics synchronised over the ranks (the default), a
+    DDP step computes the same function as a single-process step, so the curves agree up to float summation
+    order. (With --no-sync-bn each rank normalises its own 4 shapes: a different, equally valid, objective.)"""
+    steps = 12
+    common = ["--preset", "tiny", "--data", str(tiny_data), "--max-steps", str(steps), "--threads", "1",
+              "--no-progress", "--set", "train.log_every=1", "train.validate_every=6", "train.checkpoint_every=6"]
+    ddp = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "aonet",
+         "train", "--out", str(tmp_path / "ddp"), *common],
+        cwd=REPO, env=_env(), capture_output=True, text=True, timeout=240,
+    )
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+    assert "2 process(es)" in ddp.stderr
+    cfg = tiny_cfg(tiny_data, max_steps=steps, log_every=1, validate_every=6, checkpoint_every=6)
+    single = train(cfg, tmp_path / "single", progress=False, tensorboard=False)
+
+    ddp_loss = [e["loss"] for e in read_log(tmp_path / "ddp", "train")]
+    one_loss = [e["loss"] for e in read_log(single, "train")]
+    assert len(ddp_loss) == len(one_loss) == steps
+    assert ddp_loss[0] == pytest.approx(one_loss[0], rel=1e-6)  # same weights: only summation order differs
+    assert ddp_loss == pytest.approx(one_loss, rel=1e-3)
+    ddp_val = [e["val_loss"] for e in read_log(tmp_path / "ddp", "val")]
+    one_val = [e["val_loss"] for e in read_log(single, "val")]
+    assert ddp_val == pytest.approx(one_val, rel=1e-3)
+    # Weights are not compared one by one: biases feeding a BatchNorm have a zero gradient in exact arithmetic,
+    # so their float-noise gradients, normalised by Adam, move them by ~lr per step in arbitrary directions
+    # (with the BN running means following). The *functions* agree: compare the final networks' predictions.
+    from aonet.data import ShapeNetDataset
+
+    ds = ShapeNetDataset(tiny_data, "val", img_size=64, n_points=512, with_points_iou=True)
+    batch = torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
+    logits = []
+    for run in (tmp_path / "ddp", single):
+        model = load_model(run / LATEST)
+        with torch.no_grad():
+            logits.append(model(batch["points_iou"], batch["image"]))
+    assert (logits[0] - logits[1]).abs().max() < 0.05
+    assert ((logits[0] > 0) != (logits[1] > 0)).float().mean() < 1e-3
+
+
+# ------------------------------------------------------------------------------------------------ guards
+
+
+class _PoisonedAfter(torch.utils.data.Dataset):
+    """Wraps a dataset; items after the first `n` loads have NaN points (so the loss becomes NaN)."""
+
+    def __init__(self, ds, n: int):
+        self.ds, self.n, self.calls = ds, n, 0
+
+    def __len__(self):
+        return len(self.ds)
+
+    def set_epoch(self, epoch):
+        self.ds.set_epoch(epoch)
+
+    def __getitem__(self, idx):
+        item = dict(self.ds[idx])
+        self.calls += 1
+        if self.calls > self.n:
+            item["points"] = torch.full_like(item["points"], float("nan"))
+        return item
+
+
+def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_good_checkpoint(tiny_data, tmp_path):
+    from aonet.data import ShapeNetDataset
+
+    cfg = tiny_cfg(tiny_data, max_steps=100, checkpoint_every=10, validate_every=10)
+    ds = _PoisonedAfter(ShapeNetDataset(tiny_data, "train", img_size=64, n_points=512), n=8 * 25)
+    with pytest.raises(TrainingDiverged, match=r"loss became nan at step 26.*latest.safetensors \(step 20\)"):
+        train(cfg, tmp_path / "run", train_dataset=ds, progress=False, tensorboard=False)
+    ckpt = load_checkpoint(tmp_path / "run" / LATEST)
+    assert ckpt.train_state["step"] == 20
+    assert all(torch.isfinite(v).all() for v in ckpt.model_state.values() if v.is_floating_point())
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ({"batch_size": 0}, "train.batch_size must be a positive integer"),
+        ({"lr": -1.0}, "train.lr must be a positive number"),
+        ({"threshold": 1.5}, r"train.threshold must lie in \(0, 1\)"),
+        ({"amp": "fp16"}, "fp16 needs CUDA"),
+        ({"max_steps": -1}, "train.max_steps must be >= 0"),
+    ],
+)
+def test_bad_config_is_rejected(tiny_data, tmp_path, override, message):
+    if override.get("amp") == "fp16" and torch.cuda.is_available():
+        pytest.skip("fp16 is allowed on CUDA")
+    cfg = tiny_cfg(tiny_data, device="cpu", **override)
+    with pytest.raises(AonetError, match=message):
+        train(cfg, tmp_path / "run", progress=False)
+
+
+def test_cli_reports_errors_without_traceback(tiny_data, tmp_path):
+    from aonet.cli import main
+
+    assert main(["train", "--preset", "tiny", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")]) == 2
+    assert main(["train", "--preset", "nosuch", "--out", str(tmp_path / "r")]) == 2
+    assert main(["train", "--preset", "tiny", "--data", str(tiny_data), "--out", str(tmp_path / "r"),
+                 "--set", "train.amp=fp8"]) == 2
+
+
+def test_bf16_autocast_channels_last_trains(tiny_data, tmp_path):
+    cfg = tiny_cfg(tiny_data, max_steps=30, validate_every=30, amp="bf16", log_every=10)
+    run = train(cfg, tmp_path / "run", progress=False, tensorboard=False, channels_last=True)
+    losses = [e["loss"] for e in read_log(run, "train")]
+    assert all(torch.isfinite(torch.tensor(losses))) and losses[-1] < losses[0]
+
+
+@pytest.mark.slow
+def test_torch_compile_matches_eager(tiny_data, tmp_path):
+    cfg = tiny_cfg(tiny_data, max_steps=5, validate_every=5, log_every=1)
+    eager = [e["loss"] for e in read_log(train(cfg, tmp_path / "eager", progress=False, tensorboard=False), "train")]
+    cfg.train.compile = True
+    comp = [e["loss"] for e in read_log(train(cfg, tmp_path / "comp", progress=False, tensorboard=False), "train")]
+    assert comp == pytest.approx(eager, rel=1e-3)
+
+
+def test_rendered_predictions_grid(tiny_data):
+    from aonet.data import ShapeNetDataset
+    from aonet.models import build_model
+    from aonet.train import render_predictions
+
+    ds = ShapeNetDataset(tiny_data, "val", img_size=64, n_points=16, with_points_iou=True)
+    grid = render_predictions(build_model(get_config("tiny").model), [ds[0], ds[1]], resolution=32)
+    assert grid.shape == (3, 2 * 34 + 2, 3 * 34 + 2)
+    assert 0 <= float(grid.min()) and float(grid.max()) <= 1
+
+
+def test_result_does_not_depend_on_the_number_of_workers(tiny_data, tmp_path):
+    runs = []
+    for workers in (0, 2):
+        cfg = tiny_cfg(tiny_data, max_steps=6, validate_every=6, checkpoint_every=6)
+        cfg.data.workers = workers
+        runs.append(_weights(train(cfg, tmp_path / f"w{workers}", progress=False, tensorboard=False) / LATEST))
+    assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])
