@@ -51,7 +51,7 @@ class ExtractOptions:
     refine_steps: int = 0
     bf16: bool = False
     """Run the decoder under bfloat16 autocast (faster on CPUs with AMX and on GPUs; mesh may differ slightly)."""
-    chunk: int = 65536
+    chunk: int | None = None
 
 
 @dataclass

@@ -119,8 +119,10 @@ class FoldedDecoder(nn.Module):
     """The eval-mode CBN decoder specialised to one code c: inference only, same logits up to rounding.
 
     Every CBN becomes a per-channel scale/shift computed once from c; the CBN after each block's fc_0 is folded
-    into fc_0's weights (no ReLU between them). What is left per block is one multiply-add, two matmuls and two
-    ReLUs, which with `dtype=torch.bfloat16` run on the CPU's matrix units (AMX) or tensor cores.
+    into fc_0's weights (no ReLU between them); the biases added to the residual stream (fc_p's, each fc_1's)
+    are carried as one offset folded into the next shift, and the residual add is fused into fc_1's matmul.
+    Per block that leaves one multiply-add, two matmuls and two in-place ReLUs, which with
+    `dtype=torch.bfloat16` run on the CPU's matrix units (AMX) or tensor cores.
     Built by `OccupancyDecoder.fold(c)`; call it with points (N, 3) -> logits (N,).
     """
 
@@ -136,33 +138,33 @@ class FoldedDecoder(nn.Module):
             scale = norm.gamma(c)[0] * torch.rsqrt(norm.bn.running_var + norm.eps)
             return scale, norm.beta(c)[0] - norm.bn.running_mean * scale
 
-        def param(t: torch.Tensor) -> nn.Parameter:
+        def buffer(t: torch.Tensor) -> nn.Parameter:
             return nn.Parameter(t.detach().to(dtype).contiguous(), requires_grad=False)
 
         self.dtype = dtype
-        self.w_p, self.b_p = param(decoder.fc_p.weight.t()), param(decoder.fc_p.bias)
-        self.s0, self.t0, self.w0, self.b0, self.w1, self.b1 = (nn.ParameterList() for _ in range(6))
+        self.w_p = buffer(decoder.fc_p.weight.t())  # (3, hidden); its bias travels in `offset`
+        offset = decoder.fc_p.bias  # what the residual stream is missing: sum of the biases added to it
+        self.s0, self.t0, self.w0, self.b0, self.w1 = (nn.ParameterList() for _ in range(5))
         for block in decoder.blocks:
             s0, t0 = affine(block.norm_0)
             s1, t1 = affine(block.norm_1)
-            self.s0.append(param(s0))
-            self.t0.append(param(t0))
-            self.w0.append(param((block.fc_0.weight * s1[:, None]).t()))  # (in, out) for x @ w
-            self.b0.append(param(block.fc_0.bias * s1 + t1))
-            self.w1.append(param(block.fc_1.weight.t()))
-            self.b1.append(param(block.fc_1.bias))
+            self.s0.append(buffer(s0))
+            self.t0.append(buffer(t0 + s0 * offset))
+            self.w0.append(buffer((block.fc_0.weight * s1[:, None]).t()))  # (in, out) for x @ w
+            self.b0.append(buffer(block.fc_0.bias * s1 + t1))
+            self.w1.append(buffer(block.fc_1.weight.t()))
+            offset = offset + block.fc_1.bias
         s, t = affine(decoder.norm)
-        self.s, self.t = param(s), param(t)
-        self.w_out, self.b_out = param(decoder.fc_out.weight.t()), param(decoder.fc_out.bias)
+        self.s, self.t = buffer(s), buffer(t + s * offset)
+        self.w_out, self.b_out = buffer(decoder.fc_out.weight.t()), buffer(decoder.fc_out.bias)
 
     @torch.no_grad()
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """points (N, 3) -> logits (N,) float32."""
-        net = torch.addmm(self.b_p, points.to(self.dtype), self.w_p)  # (N, hidden)
-        for s0, t0, w0, b0, w1, b1 in zip(self.s0, self.t0, self.w0, self.b0, self.w1, self.b1, strict=True):
+        net = points.to(self.dtype) @ self.w_p  # (N, hidden), residual stream without its biases
+        for s0, t0, w0, b0, w1 in zip(self.s0, self.t0, self.w0, self.b0, self.w1, strict=True):
             h = torch.addcmul(t0, net, s0).relu_()
             h = torch.addmm(b0, h, w0).relu_()
-            net = torch.addmm(net, h, w1).add_(b1)
+            net = torch.addmm(net, h, w1)  # residual add fused into the matmul
         h = torch.addcmul(self.t, net, self.s).relu_()
         return torch.addmm(self.b_out, h, self.w_out).squeeze(-1).float()
-

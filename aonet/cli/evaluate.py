@@ -1,0 +1,78 @@
+"""`aonet generate` (a split -> meshes in ONet's layout) and `aonet eval` (meshes -> per-category tables)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("generate", help="reconstruct every shape of a split: GEN/meshes/<synset>/<model>.off")
+    p.add_argument("--run", required=True, help="trained run folder (model.safetensors + config.json)")
+    p.add_argument("--data", required=True, help="dataset root in ONet's layout")
+    p.add_argument("--split", default="test", help="split list to reconstruct (default: test)")
+    p.add_argument("--out", required=True, help="output folder GEN")
+    p.add_argument("--categories", help="comma-separated names or synsets (default: all in the dataset)")
+    p.add_argument("--device", default="auto", help="auto (cuda > mps > cpu) or a torch device")
+    p.add_argument("--resolution0", type=int, default=32, help="MISE coarse resolution (ONet: 32)")
+    p.add_argument("--upsampling-steps", type=int, default=2, help="MISE subdivision levels (ONet: 2)")
+    p.add_argument("--dense", type=int, help="evaluate a dense grid of this many cells instead of MISE")
+    p.add_argument("--threshold", type=float, help="occupancy probability of the surface (default: the run's, 0.2)")
+    p.add_argument("--simplify", type=int, help="decimate meshes to about this many faces (off for reported numbers)")
+    p.add_argument("--refine-steps", type=int, default=0, help="ONet-style gradient refinement steps (default off)")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 decoder (faster on AMX CPUs / GPUs; opt-in)")
+    p.add_argument("--chunk", type=int, help="points per decoder call (default: 4096 on CPU, 65536 on GPU)")
+    p.add_argument("--limit", type=int, help="only the first N shapes of each category")
+    p.add_argument("--overwrite", action="store_true", help="regenerate meshes that already exist")
+    p.add_argument("--no-inputs", action="store_true", help="do not write the input images")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_generate)
+
+    p = subparsers.add_parser("eval", help="score meshes against a split: per_shape.csv, summary.json, table.md")
+    p.add_argument("--meshes", required=True, help="folder with meshes/<synset>/<model>.off (ours or ONet's)")
+    p.add_argument("--data", required=True, help="dataset root in ONet's layout")
+    p.add_argument("--split", default="test", help="split list to score (default: test)")
+    p.add_argument("--out", required=True, help="output folder EVAL")
+    p.add_argument("--categories", help="comma-separated names or synsets (default: all in the dataset)")
+    p.add_argument("--n-samples", type=int, default=100_000, help="points sampled per predicted mesh (ONet: 100k)")
+    p.add_argument("--fscore-threshold", type=float, default=0.01,
+                   help="F-score distance (default 0.01 = 1%% of the unit cube side)")
+    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% intervals")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--limit", type=int, help="only the first N shapes of each category")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_eval)
+
+
+def run_generate(args: argparse.Namespace) -> int:
+    from aonet.generate import GenerateOptions, generate
+
+    options = GenerateOptions(
+        resolution0=args.resolution0, upsampling_steps=args.upsampling_steps, threshold=args.threshold,
+        dense=args.dense, simplify=args.simplify, refine_steps=args.refine_steps, bf16=args.bf16, chunk=args.chunk,
+    )  # fmt: skip
+    summary = generate(
+        args.run, args.data, args.split, args.out, categories=args.categories, options=options, device=args.device,
+        limit=args.limit, overwrite=args.overwrite, save_inputs=not args.no_inputs, progress=not args.quiet,
+    )  # fmt: skip
+    per_mesh = summary["mean_seconds_per_mesh"]
+    timing = f", {per_mesh:.2f} s per mesh (encode + extract)" if per_mesh is not None else ""
+    print(f"generated {summary['generated']} meshes ({summary['skipped_existing']} already there, "
+          f"{summary['empty']} empty) on {summary['device']}{timing} -> {args.out}/meshes")  # fmt: skip
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from aonet.evaluate import evaluate
+
+    summary = evaluate(
+        args.meshes, args.data, args.split, args.out, categories=args.categories, n_samples=args.n_samples,
+        seed=args.seed, fscore_threshold=args.fscore_threshold, bootstrap=args.bootstrap, limit=args.limit,
+        progress=not args.quiet,
+    )  # fmt: skip
+    print((Path(args.out) / "table.md").read_text(), end="")
+    if summary["missing"]:
+        shown = ", ".join(summary["missing"][:5]) + (" ..." if len(summary["missing"]) > 5 else "")
+        print(f"missing meshes (scored as empty): {len(summary['missing'])}: {shown}")
+    return 0

@@ -1,0 +1,230 @@
+"""Generate meshes for a dataset split with a trained run, in ONet's output layout.
+
+`generate(run, data_root, split, out)` writes ``out/meshes/<synset>/<model>.off`` (the layout of ONet's
+`generate.py`, so `aonet eval` scores either), the input image the network saw as ``out/input/<synset>/<model>.png``,
+per-mesh timings in ``out/generation.csv`` and a summary in ``out/generation.json``. Meshes are in the normalised
+object frame of the data. Existing meshes are kept unless `overwrite`, so an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import trimesh
+
+from aonet.errors import AonetError
+
+TIMING_FIELDS = (
+    "synset", "model", "vertices", "faces", "points_evaluated",
+    "seconds_load", "seconds_encode", "seconds_field", "seconds_mise", "seconds_marching_cubes",
+    "seconds_simplify", "seconds_refine", "seconds_extract", "seconds_total",
+)  # fmt: skip
+
+
+@dataclass
+class GenerateOptions:
+    """Mesh extraction settings (see `aonet.extract.extract_mesh`); the defaults are ONet's."""
+
+    resolution0: int = 32
+    upsampling_steps: int = 2
+    threshold: float | None = None
+    """Occupancy probability of the surface; None = the run's `train.threshold` (0.2 by default)."""
+    dense: int | None = None
+    simplify: int | None = None
+    refine_steps: int = 0
+    bf16: bool = False
+    """bfloat16 autocast for the decoder (opt-in: the mesh can differ slightly from fp32)."""
+    chunk: int | None = None
+    """Points per decoder call; None = 4096 on the CPU, 65536 on GPUs."""
+
+
+def mesh_path(out_dir: str | os.PathLike, synset: str, model: str) -> Path:
+    """Where `generate` writes (and `evaluate` looks for) one shape's mesh: out/meshes/<synset>/<model>.off."""
+    return Path(out_dir) / "meshes" / synset / f"{model}.off"
+
+
+def write_off(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
+    """Write a triangle mesh as ASCII OFF (ONet's format), vertices with 7 significant digits (~1e-7 here)."""
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    lines = [f"OFF\n{len(vertices)} {len(faces)} 0\n"]
+    if len(vertices):
+        lines.append(("%.7g %.7g %.7g\n" * len(vertices)) % tuple(vertices.ravel()))
+    if len(faces):
+        lines.append(("3 %d %d %d\n" * len(faces)) % tuple(faces.ravel()))
+    Path(path).write_text("".join(lines))
+
+
+def read_off(path: str | os.PathLike) -> trimesh.Trimesh:
+    """Read an OFF file fast (numpy parsing for the usual all-triangle files; trimesh for anything else).
+
+    Returns the mesh unprocessed (no vertex merging or reordering), possibly empty.
+    Raises ValueError for a file that is not OFF.
+    """
+    text = Path(path).read_text()
+    if "#" in text:  # comments
+        text = "\n".join(line.split("#", 1)[0] for line in text.splitlines())
+    tokens = text.split(None, 4)
+    if not tokens or not tokens[0].upper().endswith("OFF"):
+        raise ValueError(f"{path}: not an OFF file")
+    if tokens[0].upper() != "OFF":  # COFF, NOFF, ...: let trimesh handle the variants
+        return trimesh.load(path, file_type="off", force="mesh", process=False)
+    n_vertices, n_faces = int(tokens[1]), int(tokens[2])
+    numbers = np.fromstring(tokens[4], sep=" ") if len(tokens) > 4 else np.zeros(0)  # C parser
+    if len(numbers) != 3 * n_vertices + 4 * n_faces or (
+        n_faces and not np.all(numbers[3 * n_vertices :: 4] == 3)
+    ):  # polygons or per-face colours
+        return trimesh.load(path, file_type="off", force="mesh", process=False)
+    vertices = numbers[: 3 * n_vertices].reshape(n_vertices, 3)
+    faces = numbers[3 * n_vertices :].reshape(n_faces, 4)[:, 1:].astype(np.int64)
+    return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def _save_image(image: torch.Tensor, path: Path) -> None:
+    """(3, H, W) float in [0, 1] -> PNG."""
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    array = (image.clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+    Image.fromarray(array).save(path)
+
+
+def generate(
+    run_dir: str | os.PathLike,
+    data_root: str | os.PathLike,
+    split: str = "test",
+    out_dir: str | os.PathLike = "generation",
+    *,
+    categories: list[str] | str | None = None,
+    options: GenerateOptions | None = None,
+    device: str | torch.device | None = None,
+    limit: int | None = None,
+    overwrite: bool = False,
+    save_inputs: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Reconstruct every shape of a split from its first view (view 000, as ONet's test protocol).
+
+    Args:
+        run_dir: run directory (or weights file) of a trained model (`aonet.load_model`).
+        data_root: dataset in ONet's layout; split: which `<split>.lst`.
+        out_dir: output folder (created).
+        categories: names or synsets to restrict to (default: all of the dataset).
+        options: extraction settings.
+        device: torch device (default: cuda > mps > cpu).
+        limit: only the first `limit` shapes of each category (for quick looks).
+        overwrite: regenerate meshes that already exist.
+        save_inputs: also write the input image of each shape.
+        progress: show a progress bar.
+
+    Returns:
+        summary dict (also written to out/generation.json): counts, mean seconds per mesh and per stage,
+        options, run, device.
+    """
+    from tqdm import tqdm
+
+    from aonet.checkpoint import load_model, read_config
+    from aonet.data import ShapeNetDataset
+    from aonet.extract import ModelField, extract_mesh
+    from aonet.device import select_device
+
+    options = options or GenerateOptions()
+    cfg = read_config(run_dir)
+    device = select_device(device)
+    model = load_model(run_dir, device=device)
+    threshold = cfg.train.threshold if options.threshold is None else options.threshold
+    dataset = ShapeNetDataset(data_root, split, categories, img_size=cfg.data.img_size, n_points=1, random_view=False)
+    indices = list(range(len(dataset)))
+    if limit is not None:
+        taken: Counter[str] = Counter()
+        indices = []
+        for i, (synset, _) in enumerate(dataset.models):
+            if taken[synset] < limit:
+                taken[synset] += 1
+                indices.append(i)
+    if not indices:
+        raise AonetError(f"{data_root}: split {split!r} has no shapes")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+
+    rows: list[dict[str, Any]] = []
+    skipped = 0
+    bar = tqdm(indices, desc="generate", unit="mesh", disable=not progress, dynamic_ncols=True)
+    for idx in bar:
+        synset, model_id = dataset.models[idx]
+        target = mesh_path(out, synset, model_id)
+        if target.exists() and not overwrite:
+            skipped += 1
+            continue
+        t0 = time.perf_counter()
+        item = dataset[idx]
+        t1 = time.perf_counter()
+        with torch.no_grad():  # not inference_mode: refinement needs the code in autograd-capable form
+            code = model.encode(item["image"][None].to(device))[0]
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        t2 = time.perf_counter()
+        mesh, stats = extract_mesh(
+            ModelField(model, code, bf16=options.bf16),
+            resolution0=options.resolution0,
+            upsampling_steps=options.upsampling_steps,
+            threshold=threshold,
+            dense=options.dense,
+            simplify=options.simplify,
+            refine_steps=options.refine_steps,
+            chunk=options.chunk,
+            device=device,
+        )
+        t3 = time.perf_counter()
+        target.parent.mkdir(parents=True, exist_ok=True)
+        write_off(mesh, target)
+        if save_inputs:
+            _save_image(item["image"], out / "input" / synset / f"{model_id}.png")
+        seconds = stats["seconds"]
+        row = {
+            "synset": synset, "model": model_id, "vertices": len(mesh.vertices), "faces": len(mesh.faces),
+            "points_evaluated": stats["points_evaluated"], "seconds_load": t1 - t0, "seconds_encode": t2 - t1,
+            "seconds_field": seconds["field"], "seconds_mise": seconds["mise"],
+            "seconds_marching_cubes": seconds["marching_cubes"], "seconds_simplify": seconds["simplify"],
+            "seconds_refine": seconds["refine"], "seconds_extract": t3 - t2, "seconds_total": time.perf_counter() - t0,
+        }  # fmt: skip
+        rows.append(row)
+        bar.set_postfix(mesh_s=f"{row['seconds_encode'] + row['seconds_extract']:.2f}", faces=len(mesh.faces))
+
+    timing_file = out / "generation.csv"
+    append = timing_file.exists() and not overwrite
+    with timing_file.open("a" if append else "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=TIMING_FIELDS)
+        if not append:
+            writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in row.items()})
+
+    def mean(key: str) -> float | None:
+        return float(np.mean([r[key] for r in rows])) if rows else None
+
+    summary = {
+        "run": str(run_dir),
+        "data": str(data_root),
+        "split": split,
+        "device": str(device),
+        "threads": torch.get_num_threads(),
+        "options": {**asdict(options), "threshold": threshold},
+        "generated": len(rows),
+        "skipped_existing": skipped,
+        "empty": sum(r["faces"] == 0 for r in rows),
+        "mean_seconds": {k[len("seconds_"):]: mean(k) for k in TIMING_FIELDS if k.startswith("seconds_")},
+        "mean_seconds_per_mesh": mean("seconds_encode") + mean("seconds_extract") if rows else None,
+        "mean_points_evaluated": mean("points_evaluated"),
+    }  # fmt: skip
+    (out / "generation.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary

@@ -1,0 +1,322 @@
+"""Reconstruction metrics with ONet's definitions (`MeshEvaluator`), as pure numpy functions.
+
+Frame: the normalised object frame, in which the shape's bounding box has its longest side 1 (the unit cube)
+and ONet's sampling box is [-0.55, 0.55]^3 (side 1.1, with padding). Distances are Euclidean (not squared).
+  accuracy     = mean over predicted surface points of the distance to the nearest GT point
+  completeness = mean over GT surface points of the distance to the nearest predicted point
+  Chamfer-L1   = (accuracy + completeness) / 2, reported raw and x10 (the unit of ONet's paper tables)
+  normal consistency = mean of |n_gt . n_pred| over both directions' nearest neighbours (unit normals)
+  IoU          = |inside_pred & occ_gt| / |inside_pred | occ_gt| on the GT occupancy points
+  F-score      = harmonic mean of precision (pred points within d of GT) and recall (GT within d of pred),
+                 with d = 0.01 = 1% of the side of the unit cube the shape is normalised into (Tatarchenko
+                 et al. 2019). This is NOT 1% of ONet's padded 1.1 box (that would be d = 0.011).
+An empty prediction scores ONet's values (accuracy = completeness = Chamfer = sqrt(3), NC = -1, IoU = 0) plus
+F = 0, and is flagged `empty` so it can be counted (ONet silently dropped such meshes from its Chamfer mean).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import trimesh
+
+FSCORE_THRESHOLD = 0.01
+"""F-score distance: 1% of the side of the unit cube (the shape's longest bounding-box side is 1)."""
+
+EMPTY_VALUES: dict[str, float] = {
+    "iou": 0.0,
+    "chamfer_l1": math.sqrt(3.0),
+    "chamfer_l1_x10": 10.0 * math.sqrt(3.0),
+    "normal_consistency": -1.0,
+    "fscore": 0.0,
+    "precision": 0.0,
+    "recall": 0.0,
+    "accuracy": math.sqrt(3.0),
+    "completeness": math.sqrt(3.0),
+}
+"""Metric values of an empty prediction (ONet's `EMPTY_PCL_DICT`; F-score, precision, recall 0)."""
+
+
+# ------------------------------------------------------------------------------------------------ inside test
+def _is_closed_cycle(faces: np.ndarray) -> bool:
+    """True when every directed edge (a, b) is matched by a (b, a): the winding number is then an integer,
+    constant on every connected region that the surface does not cross (closed, consistently oriented mesh,
+    self-intersections allowed)."""
+    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
+    n = int(faces.max()) + 1
+    forward = np.sort(edges[:, 0] * n + edges[:, 1])
+    backward = np.sort(edges[:, 1] * n + edges[:, 0])
+    return bool(np.array_equal(forward, backward))
+
+
+def _surface_free_labels(
+    vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, cell: float, grid: int, max_marks: int
+) -> np.ndarray | None:
+    """Label the cells of a grid^3 grid that no triangle's bounding box touches (0 = touched, 1.. = region)."""
+    from scipy import ndimage
+
+    corners = vertices[faces]  # (F, 3, 3)
+    slack = 1e-6 * grid
+    lo = np.floor((corners.min(axis=1) - origin) / cell - slack).astype(np.int64).clip(0, grid - 1)
+    hi = np.floor((corners.max(axis=1) - origin) / cell + slack).astype(np.int64).clip(0, grid - 1)
+    extent = hi - lo + 1  # (F, 3) cells per axis covered by each triangle's box
+    count = extent.prod(axis=1)
+    total = int(count.sum())
+    if total > max_marks:
+        return None
+    tri = np.repeat(np.arange(len(faces)), count)
+    rank = np.arange(total) - np.repeat(np.cumsum(count) - count, count)  # position inside the triangle's box
+    ex, ey = extent[tri, 0], extent[tri, 1]
+    ix = lo[tri, 0] + rank % ex
+    iy = lo[tri, 1] + (rank // ex) % ey
+    iz = lo[tri, 2] + rank // (ex * ey)
+    touched = np.zeros((grid,) * 3, dtype=bool)
+    touched[ix, iy, iz] = True
+    labels, _ = ndimage.label(~touched)
+    return labels
+
+
+def winding_number(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Generalised winding number of a triangle soup at query points (point-cloud-utils' fast approximation).
+
+    Args:
+        vertices: (V, 3) float; faces: (F, 3) int; points: (N, 3) float, same frame.
+
+    Returns:
+        (N,) float32: ~1 inside, ~0 outside, fractional near holes of open meshes (sign follows orientation).
+    """
+    import point_cloud_utils as pcu
+
+    return pcu.triangle_soup_fast_winding_number(
+        np.ascontiguousarray(vertices, dtype=np.float32),
+        np.ascontiguousarray(faces, dtype=np.int32),
+        np.ascontiguousarray(points, dtype=np.float32),
+    )
+
+
+def inside_mesh(
+    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, *, grid: int = 64, fast: bool = True
+) -> np.ndarray:
+    """Inside test: winding number > 0.5, robust to open, self-intersecting and multi-part meshes.
+
+    With `fast` and a closed, consistently oriented mesh, points in grid cells that no triangle's bounding box
+    touches take the winding number of one representative point of their surface-free region (the winding
+    number of such a mesh is constant there); the other points are tested one by one. The answer equals the
+    one-by-one test; only the time changes.
+
+    Args:
+        vertices: (V, 3) float mesh vertices; faces: (F, 3) int.
+        points: (N, 3) float query points.
+        grid: cells per axis of the acceleration grid over the points' bounding box.
+        fast: use the grid shortcut when it applies.
+
+    Returns:
+        (N,) bool, True inside.
+    """
+    points = np.asarray(points, dtype=np.float32)
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    if len(faces) == 0 or len(points) == 0:
+        return np.zeros(len(points), dtype=bool)
+    labels = None
+    if fast and len(points) > 8 * grid**2 and _is_closed_cycle(faces):
+        origin = points.min(axis=0).astype(np.float64)
+        cell = float((points.max(axis=0) - origin).max()) / grid * (1 + 1e-6) + 1e-12
+        labels = _surface_free_labels(vertices, faces, origin, cell, grid, max_marks=8 * grid**3)
+    if labels is None:
+        return winding_number(vertices, faces, points) > 0.5
+    index = np.floor((points - origin) / cell).astype(np.int64).clip(0, grid - 1)
+    point_label = labels[index[:, 0], index[:, 1], index[:, 2]]
+    near = point_label == 0
+    n_regions = int(labels.max())
+    some_cell = np.zeros(n_regions + 1, dtype=np.int64)
+    some_cell[labels.ravel()] = np.arange(labels.size)  # any one cell of each region
+    centres = origin + (np.stack(np.unravel_index(some_cell[1:], labels.shape), axis=1) + 0.5) * cell
+    n_near = int(near.sum())
+    queries = np.concatenate([points[near], centres.astype(np.float32)])
+    inside_queries = winding_number(vertices, faces, queries) > 0.5
+    region_inside = np.concatenate([[False], inside_queries[n_near:]])
+    inside = region_inside[point_label]
+    inside[near] = inside_queries[:n_near]
+    return inside
+
+
+def iou(occupancy_pred: np.ndarray, occupancy_gt: np.ndarray) -> float:
+    """Intersection over union of two occupancy vectors (N,) (bool, or probabilities thresholded at 0.5).
+
+    Returns NaN when both are empty (undefined)."""
+    a = np.asarray(occupancy_pred) >= 0.5
+    b = np.asarray(occupancy_gt) >= 0.5
+    union = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b) / union) if union else float("nan")
+
+
+# ---------------------------------------------------------------------------------------------- point clouds
+def sample_surface(
+    mesh: trimesh.Trimesh, count: int, *, seed: int | np.random.Generator = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted uniform samples on a mesh with the normals of the faces they lie on.
+
+    Args:
+        mesh: triangle mesh (any frame); count: number of samples; seed: int or numpy Generator.
+
+    Returns:
+        points (count, 3) float32, normals (count, 3) float32 unit length (right-hand rule of the face order).
+    """
+    rng = np.random.default_rng(seed)
+    corners = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)]  # (F, 3, 3)
+    edge1 = corners[:, 1] - corners[:, 0]
+    edge2 = corners[:, 2] - corners[:, 0]
+    cross = np.cross(edge1, edge2)
+    double_area = np.linalg.norm(cross, axis=1)
+    cumulative = np.cumsum(double_area)
+    if len(cumulative) == 0 or cumulative[-1] <= 0:
+        raise ValueError("cannot sample a mesh with no surface area")
+    face = np.searchsorted(cumulative, rng.random(count) * cumulative[-1], side="right")
+    face = face.clip(0, len(cumulative) - 1)
+    u, v = rng.random((2, count))
+    fold = u + v > 1.0  # reflect into the triangle
+    u[fold], v[fold] = 1.0 - u[fold], 1.0 - v[fold]
+    points = corners[face, 0] + u[:, None] * edge1[face] + v[:, None] * edge2[face]
+    normals = cross[face] / double_area[face, None]
+    return points.astype(np.float32), normals.astype(np.float32)
+
+
+def _spatial_order(points: np.ndarray, cells: int = 16) -> np.ndarray:
+    """Permutation that groups points by the cell of a cells^3 grid over their bounding box (O(N) radix sort)."""
+    low = points.min(axis=0)
+    scale = (cells - 1e-3) / max(float(np.ptp(points, axis=0).max()), 1e-12)
+    cell = ((points - low) * scale).astype(np.int16)
+    key = (cell[:, 0] * cells + cell[:, 1]) * cells + cell[:, 2]
+    return np.argsort(key, kind="stable")
+
+
+def nearest_neighbours(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each source point (N, 3), the Euclidean distance (N,) float to and index (N,) of its nearest target
+    point (M, 3) (exact, pykdtree). Queries run in spatially grouped order (about 1.5x faster on 100k)."""
+    from pykdtree.kdtree import KDTree
+
+    source = np.ascontiguousarray(source, dtype=np.float32)
+    target = np.ascontiguousarray(target, dtype=np.float32)
+    order = _spatial_order(source) if len(source) > 1 else np.arange(len(source))
+    distance, index = KDTree(target, leafsize=32).query(source[order], k=1)
+    out_distance = np.empty(len(source), dtype=np.float64)
+    out_index = np.empty(len(source), dtype=np.int64)
+    out_distance[order] = distance
+    out_index[order] = index
+    return out_distance, out_index
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    vectors = np.asarray(vectors, dtype=np.float32)
+    return vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), 1e-12)
+
+
+def fscore(
+    accuracy_distances: np.ndarray, completeness_distances: np.ndarray, threshold: float = FSCORE_THRESHOLD
+) -> tuple[float, float, float]:
+    """F-score at distance `threshold` from per-point nearest-neighbour distances.
+
+    Args:
+        accuracy_distances: (N,) predicted -> GT distances; completeness_distances: (M,) GT -> predicted.
+        threshold: distance in the normalised frame (default 0.01, 1% of the unit cube side).
+
+    Returns:
+        (fscore, precision, recall), each in [0, 1].
+    """
+    precision = float(np.mean(np.asarray(accuracy_distances) < threshold))
+    recall = float(np.mean(np.asarray(completeness_distances) < threshold))
+    f = 2.0 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return f, precision, recall
+
+
+def eval_pointcloud(
+    points_pred: np.ndarray,
+    normals_pred: np.ndarray | None,
+    points_gt: np.ndarray,
+    normals_gt: np.ndarray | None,
+    *,
+    fscore_threshold: float = FSCORE_THRESHOLD,
+) -> dict[str, float]:
+    """Surface metrics between two oriented point clouds (predicted (N, 3), GT (M, 3); normals optional).
+
+    Returns:
+        dict with accuracy, completeness, chamfer_l1, chamfer_l1_x10, normal_consistency (NaN without normals),
+        fscore, precision, recall. An empty prediction gives `EMPTY_VALUES` (without iou).
+    """
+    if len(points_pred) == 0:
+        return {k: v for k, v in EMPTY_VALUES.items() if k != "iou"}
+    accuracy_d, accuracy_i = nearest_neighbours(points_pred, points_gt)
+    completeness_d, completeness_i = nearest_neighbours(points_gt, points_pred)
+    accuracy = float(accuracy_d.mean())
+    completeness = float(completeness_d.mean())
+    chamfer = 0.5 * (accuracy + completeness)
+    if normals_pred is not None and normals_gt is not None:
+        n_pred, n_gt = _unit(normals_pred), _unit(normals_gt)
+        nc_accuracy = np.abs(np.einsum("ij,ij->i", n_pred, n_gt[accuracy_i])).mean()
+        nc_completeness = np.abs(np.einsum("ij,ij->i", n_gt, n_pred[completeness_i])).mean()
+        normal_consistency = float(0.5 * (nc_accuracy + nc_completeness))
+    else:
+        normal_consistency = float("nan")
+    f, precision, recall = fscore(accuracy_d, completeness_d, fscore_threshold)
+    return {
+        "accuracy": accuracy,
+        "completeness": completeness,
+        "chamfer_l1": chamfer,
+        "chamfer_l1_x10": 10.0 * chamfer,
+        "normal_consistency": normal_consistency,
+        "fscore": f,
+        "precision": precision,
+        "recall": recall,
+    }
+
+
+def chamfer_l1(points_a: np.ndarray, points_b: np.ndarray) -> float:
+    """Chamfer-L1 (ONet): mean of the two directions' mean nearest-neighbour Euclidean distances."""
+    return 0.5 * (float(nearest_neighbours(points_a, points_b)[0].mean()) + float(nearest_neighbours(points_b, points_a)[0].mean()))
+
+
+def is_empty(mesh: trimesh.Trimesh | None) -> bool:
+    """True for a missing mesh, one without vertices or faces, or one whose faces have no area."""
+    if mesh is None or len(mesh.vertices) == 0 or len(mesh.faces) == 0:
+        return True
+    return not float(np.asarray(mesh.area_faces).sum()) > 0
+
+
+def eval_mesh(
+    mesh: trimesh.Trimesh | None,
+    pointcloud: np.ndarray,
+    normals: np.ndarray | None,
+    points: np.ndarray,
+    occupancies: np.ndarray,
+    *,
+    n_samples: int = 100_000,
+    seed: int = 0,
+    fscore_threshold: float = FSCORE_THRESHOLD,
+) -> dict[str, Any]:
+    """All metrics of one predicted mesh against one GT shape (ONet's `MeshEvaluator.eval_mesh`).
+
+    Args:
+        mesh: prediction in the normalised object frame (None or empty = empty prediction).
+        pointcloud: (M, 3) GT surface points (ONet: the 100k of pointcloud.npz); normals: (M, 3) or None.
+        points: (N, 3) GT occupancy query points (ONet: the 100k of points.npz, in [-0.55, 0.55]^3).
+        occupancies: (N,) GT occupancy (bool, or float thresholded at 0.5), unpacked.
+        n_samples: surface samples drawn on the prediction (ONet: 100,000); seed: their seed.
+        fscore_threshold: F-score distance (default 0.01 = 1% of the unit cube side).
+
+    Returns:
+        dict: iou, chamfer_l1, chamfer_l1_x10, normal_consistency, fscore, precision, recall, accuracy,
+        completeness (floats) and empty (bool).
+    """
+    if is_empty(mesh):
+        return {**EMPTY_VALUES, "empty": True}
+    samples, sample_normals = sample_surface(mesh, n_samples, seed=seed)
+    out: dict[str, Any] = eval_pointcloud(
+        samples, sample_normals, pointcloud, normals, fscore_threshold=fscore_threshold
+    )
+    inside = inside_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), points)
+    out["iou"] = iou(inside, occupancies)
+    out["empty"] = False
+    return out
