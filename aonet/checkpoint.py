@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import random
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,39 +24,11 @@ from safetensors.torch import save as st_save
 
 from aonet.config import Config, ModelConfig, config_from_dict, config_to_dict
 from aonet.errors import AonetError
+from aonet.fileio import atomic_write_bytes, atomic_write_json
 
 MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 FORMAT = "aonet-checkpoint-v1"
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write `data` to `path` atomically: temp file in the same folder, fsync, rename, fsync the folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    try:
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:  # e.g. Windows: directories cannot be opened
-        return
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-
-
-def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False) + "\n").encode())
 
 
 def _read_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
@@ -72,6 +43,20 @@ def _read_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, st
     except (SafetensorError, ValueError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise AonetError(f"{path}: not a valid safetensors checkpoint ({exc})") from None
     return tensors, header.get("__metadata__", {}) or {}
+
+
+def _config_from_meta(meta: dict[str, str], path: Path) -> Config:
+    try:
+        return config_from_dict(json.loads(meta["config"]))
+    except json.JSONDecodeError as exc:
+        raise AonetError(f"{path}: corrupt config in the checkpoint metadata ({exc})") from None
+
+
+def _model_tensors(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Model weights of a file: training checkpoints keep them under "model/", model files at the top level."""
+    if any(k.startswith("model/") for k in tensors):
+        return {k[len("model/") :]: v for k, v in tensors.items() if k.startswith("model/")}
+    return tensors
 
 
 # ------------------------------------------------------------------------------------------- model files
@@ -106,20 +91,35 @@ def _resolve_weights(path: Path) -> Path:
     return path
 
 
+def _read_metadata(path: Path) -> dict[str, str]:
+    """The JSON metadata of a safetensors file, reading only its header."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
+    try:
+        with path.open("rb") as f:
+            header_len = int.from_bytes(f.read(8), "little")
+            if not 0 < header_len <= path.stat().st_size - 8:
+                raise ValueError(f"header length {header_len}")
+            header = json.loads(f.read(header_len))
+        return header.get("__metadata__", {}) or {}
+    except (ValueError, UnicodeDecodeError, AttributeError) as exc:
+        raise AonetError(f"{path}: not a valid safetensors checkpoint ({exc})") from None
+
+
 def read_config(path: str | os.PathLike) -> Config:
-    """The Config stored with a run directory or weights file."""
-    path = Path(path)
-    weights = _resolve_weights(path)
+    """The Config stored with a run directory or weights file: the file's embedded config, else the
+    config.json beside it (the same lookup as `load_model`)."""
+    weights = _resolve_weights(Path(path))
+    meta = _read_metadata(weights)
+    if "config" in meta:
+        return _config_from_meta(meta, weights)
     cfg_file = weights.parent / CONFIG_FILE
-    if cfg_file.is_file():
-        try:
-            return config_from_dict(json.loads(cfg_file.read_text()))
-        except json.JSONDecodeError as exc:
-            raise AonetError(f"{cfg_file}: not valid JSON ({exc})") from None
-    _, meta = _read_safetensors(weights)
-    if "config" not in meta:
-        raise AonetError(f"{weights}: no config.json beside it and no config in its metadata")
-    return config_from_dict(json.loads(meta["config"]))
+    if not cfg_file.is_file():
+        raise AonetError(f"{weights}: no config in its metadata and no {CONFIG_FILE} beside it")
+    try:
+        return config_from_dict(json.loads(cfg_file.read_text()))
+    except json.JSONDecodeError as exc:
+        raise AonetError(f"{cfg_file}: not valid JSON ({exc})") from None
 
 
 def load_model(path: str | os.PathLike, device: str | torch.device | None = None):
@@ -134,17 +134,11 @@ def load_model(path: str | os.PathLike, device: str | torch.device | None = None
     path = Path(path)
     weights = _resolve_weights(path)
     tensors, meta = _read_safetensors(weights)
-    if "config" in meta:
-        cfg = config_from_dict(json.loads(meta["config"]))
-    else:
-        cfg = read_config(path)
+    cfg = _config_from_meta(meta, weights) if "config" in meta else read_config(path)  # the file's own first
     cfg.model.pretrained = None  # weights come from the file
     model = build_model(cfg.model)
-    # training checkpoints store the model under "model/"
-    if any(k.startswith("model/") for k in tensors):
-        tensors = {k[len("model/") :]: v for k, v in tensors.items() if k.startswith("model/")}
     try:
-        model.load_state_dict(tensors, strict=True)
+        model.load_state_dict(_model_tensors(tensors), strict=True)
     except RuntimeError as exc:
         raise AonetError(f"{weights}: weights do not match the saved config: {exc}") from None
     model.eval()
@@ -260,15 +254,12 @@ def load_checkpoint(path: str | os.PathLike) -> TrainingCheckpoint:
     tensors, meta = _read_safetensors(path)
     if meta.get("format") != FORMAT or "config" not in meta:
         raise AonetError(f"{path}: not an aonet checkpoint (missing format/config metadata)")
+    config = _config_from_meta(meta, path)
     try:
-        config = config_from_dict(json.loads(meta["config"]))
         extra = _join_tensors(json.loads(meta.get("state", "{}")), tensors)
     except (json.JSONDecodeError, KeyError) as exc:
         raise AonetError(f"{path}: corrupt checkpoint metadata ({exc})") from None
-    if any(k.startswith("model/") for k in tensors):
-        model_state = {k[len("model/") :]: v for k, v in tensors.items() if k.startswith("model/")}
-    else:
-        model_state = tensors
+    model_state = _model_tensors(tensors)
     optimizer_state = extra.get("optimizer")
     if optimizer_state is not None:
         optimizer_state["state"] = _int_keys(optimizer_state.get("state", {}))

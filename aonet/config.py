@@ -259,10 +259,6 @@ def config_from_dict(data: dict[str, Any]) -> Config:
     return _fill(Config, data, "config")
 
 
-def model_config_from_dict(data: dict[str, Any]) -> ModelConfig:
-    return _fill(ModelConfig, data, "model")
-
-
 def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
     """Apply `section.field=value` strings in place (e.g. "train.lr=1e-3", "model.attention_layers=1,2").
 

@@ -61,7 +61,7 @@ def read_onet_checkpoint(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     return state
 
 
-def convert_onet(path: str | os.PathLike, out_dir: str | os.PathLike, *, c_dim: int | None = None):
+def convert_onet(path: str | os.PathLike, out_dir: str | os.PathLike):
     """Convert an ONet image checkpoint into an aonet run directory holding the no-attention model.
 
     Returns:
@@ -77,7 +77,7 @@ def convert_onet(path: str | os.PathLike, out_dir: str | os.PathLike, *, c_dim: 
     state = onet_to_aonet_state(read_onet_checkpoint(path))
     if "encoder.fc.weight" not in state:
         raise AonetError(f"{path}: no encoder.fc.weight: not an ONet image (ResNet-18) model")
-    c_dim = c_dim or state["encoder.fc.weight"].shape[0]
+    c_dim = state["encoder.fc.weight"].shape[0]
     hidden = state["decoder.fc_p.weight"].shape[0] if "decoder.fc_p.weight" in state else 256
     cfg = ModelConfig(c_dim=c_dim, hidden_size=hidden, n_blocks=5)  # ONet's image model: always 5 blocks
     model = build_model(cfg)

@@ -239,7 +239,7 @@ def build_demo(
         with lock:
             result = rec.run(image, category=category, name=Path(image).name)
         if len(result.mesh.faces) == 0:
-            raise AonetError(f"{tag}: the predicted mesh is empty at threshold {rec.extract.threshold}")
+            raise AonetError(f"{tag}: the predicted mesh is empty at threshold {rec.threshold_for(result.route.model)}")
         stem = f"{uuid.uuid4().hex[:8]}-{tag}"
         view = export_mesh(result.mesh, work / f"{stem}.glb")
         download = export_mesh(result.mesh, work / f"{stem}.obj")

@@ -98,7 +98,7 @@ def write_manifest(path: str | os.PathLike, categories: dict[str, str | os.PathL
                    router: str | os.PathLike | None = None, fallback: str | os.PathLike | None = None,
                    threshold: float = 0.5) -> Path:
     """Write a manifest JSON atomically (paths stored as given)."""
-    from aonet.checkpoint import atomic_write_json
+    from aonet.fileio import atomic_write_json
 
     data: dict[str, Any] = {"categories": {k: str(v) for k, v in categories.items()}}
     if router is not None:

@@ -10,7 +10,6 @@ counts as an empty prediction (ONet's worst-case values) and is named in the sum
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import time
@@ -21,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from aonet.errors import AonetError
+from aonet.fileio import atomic_write_json, atomic_write_text
 from aonet.metrics import FSCORE_THRESHOLD
 
 METRICS = ("iou", "chamfer_l1", "chamfer_l1_x10", "normal_consistency", "fscore")
@@ -312,8 +312,8 @@ def evaluate(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_rows(rows, out / "per_shape.csv")
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (out / "table.md").write_text(format_table(summary, title=f"{Path(meshes_dir).name} on {split}"))
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_text(out / "table.md", format_table(summary, title=f"{Path(meshes_dir).name} on {split}"))
     return summary
 
 

@@ -104,14 +104,14 @@ def run_cell(
     log.info(f"[{name}] generating and evaluating the test split")
     gen_dir = out_dir / "gen" / name
     generate(run_dir, data_root, "test", gen_dir, categories=list(eval_categories), options=generate_options,
-             limit=limit, progress=progress)
+             device=cfg.train.device, limit=limit, progress=progress)
     summary = evaluate(gen_dir, data_root, "test", out_dir / "eval" / name, categories=list(eval_categories),
                        limit=limit, progress=progress)
     result = {
         "cell": name, "category": category, "variant": variant, "run_dir": str(run_dir),
         "val_iou": _val_score(run_dir), "test": summary["categories"], "test_mean": summary["mean"],
     }
-    from aonet.checkpoint import atomic_write_json
+    from aonet.fileio import atomic_write_json
 
     atomic_write_json(cell_file, result)
     return result
@@ -188,7 +188,7 @@ def run_experiment(
 
     manifest = write_manifest(
         out / "ensemble.json",
-        {names[s]: os.path.relpath(c["run_dir"], out) for s, c in selected.items()},
+        {s: os.path.relpath(c["run_dir"], out) for s, c in selected.items()},
         router=os.path.relpath(router, out) if router else None,
         fallback=os.path.relpath(all_cells[0]["run_dir"], out) if all_cells else None,
     )
@@ -201,7 +201,7 @@ def run_experiment(
     result = {"cells": cells, "all_class": all_cells,
               "selected": {names[s]: c["variant"] for s, c in selected.items()},
               "ensemble": str(manifest), "tables": tables}
-    from aonet.checkpoint import atomic_write_json
+    from aonet.fileio import atomic_write_json
 
     atomic_write_json(out / "experiment.json", result)
     return result

@@ -17,6 +17,8 @@ import numpy as np
 import torch
 import trimesh
 
+from aonet.errors import AonetError
+
 Field = Callable[[torch.Tensor], torch.Tensor]
 """(N, 3) float32 points in the box -> (N,) occupancy logits (any float dtype, same device)."""
 
@@ -32,7 +34,7 @@ PAD_VALUE = -1e6
 def probability_to_logit(threshold: float) -> float:
     """Occupancy probability threshold tau in (0, 1) -> logit log(tau) - log(1 - tau) (tau=0.2 -> -1.3863)."""
     if not 0.0 < threshold < 1.0:
-        raise ValueError(f"threshold must be a probability in (0, 1), got {threshold}")
+        raise AonetError(f"threshold must be a probability in (0, 1), got {threshold}")
     return math.log(threshold) - math.log1p(-threshold)
 
 
@@ -214,7 +216,7 @@ def mise(
         counts: number of points evaluated in each round (sum = points evaluated).
     """
     if resolution0 < 1 or upsampling_steps < 0:
-        raise ValueError(f"need resolution0 >= 1 and upsampling_steps >= 0, got {resolution0}, {upsampling_steps}")
+        raise AonetError(f"need resolution0 >= 1 and upsampling_steps >= 0, got {resolution0}, {upsampling_steps}")
     depth = upsampling_steps
     n = (resolution0 << depth) + 1
     values = np.zeros((n, n, n), dtype=np.float32)
@@ -291,7 +293,7 @@ def simplify_mesh(mesh: trimesh.Trimesh, n_faces: int) -> trimesh.Trimesh:
     import fast_simplification
 
     if n_faces < 4:
-        raise ValueError(f"simplify target must be >= 4 faces, got {n_faces}")
+        raise AonetError(f"simplify target must be >= 4 faces, got {n_faces}")
     if len(mesh.faces) <= n_faces:
         return mesh
     vertices, faces = fast_simplification.simplify(
@@ -394,7 +396,7 @@ def extract_mesh(
     t_start = time.perf_counter()
     cells = dense if dense is not None else resolution0 << upsampling_steps
     if cells < 1:
-        raise ValueError(f"need at least one cell per axis, got {cells}")
+        raise AonetError(f"need at least one cell per axis, got {cells}")
 
     def evaluate(index: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()

@@ -9,7 +9,6 @@ object frame of the data. Existing meshes are kept unless `overwrite`, so an int
 from __future__ import annotations
 
 import csv
-import json
 import os
 import time
 from collections import Counter
@@ -22,6 +21,7 @@ import torch
 import trimesh
 
 from aonet.errors import AonetError
+from aonet.fileio import atomic_write_bytes, atomic_write_json
 
 TIMING_FIELDS = (
     "synset", "model", "vertices", "faces", "points_evaluated",
@@ -61,7 +61,7 @@ def write_off(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
         lines.append(("%.7g %.7g %.7g\n" * len(vertices)) % tuple(vertices.ravel()))
     if len(faces):
         lines.append(("3 %d %d %d\n" * len(faces)) % tuple(faces.ravel()))
-    Path(path).write_text("".join(lines))
+    atomic_write_bytes(path, "".join(lines).encode())  # a crash never leaves a half-written mesh
 
 
 def read_off(path: str | os.PathLike) -> trimesh.Trimesh:
@@ -75,7 +75,7 @@ def read_off(path: str | os.PathLike) -> trimesh.Trimesh:
         text = "\n".join(line.split("#", 1)[0] for line in text.splitlines())
     tokens = text.split(None, 4)
     if not tokens or not tokens[0].upper().endswith("OFF"):
-        raise ValueError(f"{path}: not an OFF file")
+        raise AonetError(f"{path}: not an OFF file")
     if tokens[0].upper() != "OFF":  # COFF, NOFF, ...: let trimesh handle the variants
         return trimesh.load(path, file_type="off", force="mesh", process=False)
     n_vertices, n_faces = int(tokens[1]), int(tokens[2])
@@ -134,8 +134,8 @@ def generate(
 
     from aonet.checkpoint import load_model, read_config
     from aonet.data import ShapeNetDataset
-    from aonet.extract import ModelField, extract_mesh
     from aonet.device import select_device
+    from aonet.extract import ModelField, extract_mesh
 
     options = options or GenerateOptions()
     cfg = read_config(run_dir)
@@ -226,5 +226,5 @@ def generate(
         "mean_seconds_per_mesh": mean("seconds_encode") + mean("seconds_extract") if rows else None,
         "mean_points_evaluated": mean("points_evaluated"),
     }  # fmt: skip
-    (out / "generation.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_json(out / "generation.json", summary)
     return summary

@@ -44,8 +44,8 @@ class ExtractOptions:
     upsampling_steps: int = 2
     dense: int | None = None
     """Evaluate a full (dense+1)^3 grid instead of MISE."""
-    threshold: float = 0.2
-    """Occupancy probability tau of the surface."""
+    threshold: float | None = None
+    """Occupancy probability tau of the surface; None: each run's own `train.threshold` (0.2 in every preset)."""
     simplify: int | None = None
     """Decimate to about this many faces."""
     refine_steps: int = 0
@@ -105,7 +105,8 @@ class Reconstructor:
         img_size: input side each model expects ({key: size} or one size for all); default 224.
         router: an `aonet.router.Router` (needed to route between several category models).
         threshold: router confidence below which the "fallback" model is used (if there is one).
-        names: {key: label} shown in routes (e.g. run folders).
+        tau: occupancy probability of each model's surface ({key: tau} or one value), used unless
+            `extract.threshold` is set; `from_run` / `from_ensemble` read it from each run's config.
         extract: `ExtractOptions` (or keyword arguments of it); image: `ImageOptions` (or keywords).
     """
 
@@ -117,7 +118,7 @@ class Reconstructor:
         img_size: int | dict[str, int] = 224,
         router: Any | None = None,
         threshold: float = 0.5,
-        names: dict[str, str] | None = None,
+        tau: float | dict[str, float] = 0.2,
         extract: ExtractOptions | dict[str, Any] | None = None,
         image: ImageOptions | dict[str, Any] | None = None,
     ):
@@ -128,7 +129,7 @@ class Reconstructor:
         self.img_size = {k: img_size for k in models} if isinstance(img_size, int) else dict(img_size)
         self.router = router.to(self.device).eval() if router is not None else None
         self.threshold = float(threshold)
-        self.names = dict(names or {})
+        self.tau = {k: float(tau) for k in models} if isinstance(tau, (int, float)) else dict(tau)
         self.extract = extract if isinstance(extract, ExtractOptions) else ExtractOptions(**(extract or {}))
         self.image = image if isinstance(image, ImageOptions) else ImageOptions(**(image or {}))
         categories = [k for k in self.models if k not in (SINGLE, "fallback")]
@@ -148,9 +149,8 @@ class Reconstructor:
 
         run_dir = Path(run_dir)
         model = load_model(run_dir)
-        img_size = read_config(run_dir).data.img_size
-        kwargs.setdefault("names", {SINGLE: str(run_dir)})
-        return cls({SINGLE: model}, device=device, img_size=img_size, **kwargs)
+        cfg = read_config(run_dir)
+        return cls({SINGLE: model}, device=device, img_size=cfg.data.img_size, tau=cfg.train.threshold, **kwargs)
 
     @classmethod
     def from_ensemble(cls, manifest: str | os.PathLike | dict, device: str | torch.device | None = None,
@@ -164,27 +164,26 @@ class Reconstructor:
         from aonet.router import load_router
 
         spec = load_manifest(manifest)
-        loaded: dict[Path, tuple[torch.nn.Module, int]] = {}
+        loaded: dict[Path, tuple[torch.nn.Module, int, float]] = {}
 
-        def get(run: Path) -> tuple[torch.nn.Module, int]:
+        def get(run: Path) -> tuple[torch.nn.Module, int, float]:
             if run not in loaded:
-                loaded[run] = (load_model(run), read_config(run).data.img_size)
+                cfg = read_config(run)
+                loaded[run] = (load_model(run), cfg.data.img_size, cfg.train.threshold)
             return loaded[run]
 
-        models, sizes, names = {}, {}, {}
-        for synset, run in spec.categories.items():
-            models[synset], sizes[synset] = get(run)
-            names[synset] = str(run)
+        models, sizes, taus = {}, {}, {}
+        runs = dict(spec.categories)
         if spec.fallback is not None:
-            models["fallback"], sizes["fallback"] = get(spec.fallback)
-            names["fallback"] = str(spec.fallback)
+            runs["fallback"] = spec.fallback
+        for key, run in runs.items():
+            models[key], sizes[key], taus[key] = get(run)
         router = load_router(spec.router) if spec.router is not None else None
         if router is not None:
             unknown = [s for s in spec.categories if s not in router.categories]
             if unknown:
                 raise AonetError(f"ensemble: the router does not know categories {', '.join(unknown)}")
-        return cls(models, device=device, img_size=sizes, router=router, threshold=spec.threshold, names=names,
-                   **kwargs)
+        return cls(models, device=device, img_size=sizes, router=router, threshold=spec.threshold, tau=taus, **kwargs)
 
     # ----------------------------------------------------------------------------------------------- routing
 
@@ -277,6 +276,10 @@ class Reconstructor:
         """Codes (B, c_dim) of framed images (B, 3, S, S) in [0, 1] with model `key`."""
         return self.models[key].encode(self._model_input(images, key))
 
+    def threshold_for(self, key: str = SINGLE) -> float:
+        """Occupancy probability of model `key`'s surface (extract.threshold if set, else the run's tau)."""
+        return self.extract.threshold if self.extract.threshold is not None else self.tau[key]
+
     def extract_mesh(self, code: torch.Tensor, key: str = SINGLE) -> tuple[trimesh.Trimesh, dict[str, Any]]:
         """Mesh of one code (c_dim,) with model `key`'s decoder -> (mesh, extract_mesh stats)."""
         from aonet.extract import ModelField, extract_mesh
@@ -284,7 +287,7 @@ class Reconstructor:
         o = self.extract
         field_fn = ModelField(self.models[key], code, bf16=o.bf16)
         return extract_mesh(field_fn, resolution0=o.resolution0, upsampling_steps=o.upsampling_steps,
-                            threshold=o.threshold, dense=o.dense, simplify=o.simplify, refine_steps=o.refine_steps,
+                            threshold=self.threshold_for(key), dense=o.dense, simplify=o.simplify, refine_steps=o.refine_steps,
                             chunk=o.chunk, device=self.device)
 
     # ----------------------------------------------------------------------------------------------- public
@@ -389,7 +392,7 @@ MESH_FORMATS = ("obj", "ply", "off", "glb", "stl")
 
 def export_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, file_type: str | None = None) -> Path:
     """Write a mesh atomically in one of MESH_FORMATS (from the suffix unless `file_type` is given)."""
-    from aonet.checkpoint import atomic_write_bytes
+    from aonet.fileio import atomic_write_bytes
 
     path = Path(path)
     file_type = (file_type or path.suffix.lstrip(".")).lower()

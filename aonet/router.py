@@ -91,7 +91,7 @@ def save_router(router: Router, out_dir: str | os.PathLike, metrics: dict[str, A
     """Write out_dir/router.safetensors and out_dir/router.json (config + optional metrics) atomically."""
     from safetensors.torch import save as st_save
 
-    from aonet.checkpoint import atomic_write_bytes, atomic_write_json
+    from aonet.fileio import atomic_write_bytes, atomic_write_json
 
     out_dir = Path(out_dir)
     cfg = json.loads(json.dumps(asdict(router.config)))

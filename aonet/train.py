@@ -49,6 +49,7 @@ from aonet.checkpoint import (
 from aonet.config import Config, config_to_dict
 from aonet.device import select_device
 from aonet.errors import AonetError
+from aonet.fileio import atomic_write_text
 
 log = logging.getLogger("aonet.train")
 
@@ -396,25 +397,6 @@ def _default_datasets(cfg: Config) -> tuple[Any, Any]:
     return train_ds, val_ds
 
 
-class _TqdmHandler(logging.Handler):
-    def emit(self, record: logging.LogRecord) -> None:
-        import sys
-
-        from tqdm import tqdm
-
-        tqdm.write(self.format(record), file=sys.stderr)
-
-
-def setup_logging(level: int = logging.INFO) -> None:
-    """Send `aonet.*` log records to stderr through tqdm (so they do not break progress bars)."""
-    root = logging.getLogger("aonet")
-    if not any(isinstance(h, _TqdmHandler) for h in root.handlers):
-        handler = _TqdmHandler()
-        handler.setFormatter(logging.Formatter("%(message)s"))
-        root.addHandler(handler)
-    root.setLevel(level)
-
-
 # ------------------------------------------------------------------------------------------------ train
 
 
@@ -744,7 +726,7 @@ def _truncate_log(path: Path, step: int) -> None:
                 keep.append(line)
         except json.JSONDecodeError:
             continue
-    path.write_text("".join(k + "\n" for k in keep))
+    atomic_write_text(path, "".join(k + "\n" for k in keep))
 
 
 def read_log(run_dir: str | os.PathLike, event: str | None = None) -> list[dict[str, Any]]:

@@ -70,7 +70,7 @@ def test_generate_and_eval_untrained_end_to_end(tiny_data, untrained_run, tmp_pa
 
     gen, out = tmp_path / "gen", tmp_path / "eval"
     assert main(["generate", "--run", str(untrained_run), "--data", str(tiny_data), "--split", "test",
-                 "--out", str(gen), "--device", "cpu", "--quiet"]) == 0  # fmt: skip
+                 "--out", str(gen), "--device", "cpu", "--no-progress"]) == 0  # fmt: skip
     meshes = sorted((gen / "meshes").glob("*/*.off"))
     test_models = [line for s in ("03001627", "03636649") for line in (tiny_data / s / "test.lst").read_text().split()]
     assert len(meshes) == len(test_models) > 0
@@ -80,7 +80,7 @@ def test_generate_and_eval_untrained_end_to_end(tiny_data, untrained_run, tmp_pa
     assert json.loads((gen / "generation.json").read_text())["generated"] == len(test_models)
 
     assert main(["eval", "--meshes", str(gen), "--data", str(tiny_data), "--split", "test", "--out", str(out),
-                 "--n-samples", "20000", "--bootstrap", "100", "--quiet"]) == 0  # fmt: skip
+                 "--n-samples", "20000", "--bootstrap", "100", "--no-progress"]) == 0  # fmt: skip
     rows = read_rows(out / "per_shape.csv")
     assert len(rows) == len(test_models)
     summary = json.loads((out / "summary.json").read_text())

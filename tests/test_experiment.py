@@ -48,7 +48,7 @@ def test_grid_selects_on_validation_writes_tables_and_resumes(tiny_data, tmp_pat
     assert "published, not re-run" in table1 and "Chamfer-L1 ×10" in table1
     assert "0.571" in table1  # ONet's published mean IoU (Table I)
     manifest = json.loads((exp / "ensemble.json").read_text())
-    assert set(manifest["categories"]) == {"chair", "table"}
+    assert set(manifest["categories"]) == {"03001627", "04379243"}  # keyed by synset (chair, table)
     with pytest.raises(Exception, match="router"):  # two categories need a router (not trained here)
         load_manifest(exp / "ensemble.json")
 

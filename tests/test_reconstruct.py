@@ -11,9 +11,9 @@ from PIL import Image
 import aonet
 from aonet.cli import main
 from aonet.config import get_config
+from aonet.device import select_device
 from aonet.ensemble import load_manifest, write_manifest
 from aonet.errors import AonetError
-from aonet.device import select_device
 from aonet.reconstruct import Reconstructor, expand_inputs, export_mesh
 from aonet.router import Router, RouterConfig, load_router, save_router
 

@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     from aonet.errors import AonetError
+    from aonet.log import setup_logging
+
+    setup_logging()
 
     try:
         return int(args.func(args) or 0)

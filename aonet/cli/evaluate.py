@@ -24,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, help="only the first N shapes of each category")
     p.add_argument("--overwrite", action="store_true", help="regenerate meshes that already exist")
     p.add_argument("--no-inputs", action="store_true", help="do not write the input images")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_generate)
 
     p = subparsers.add_parser("eval", help="score meshes against a split: per_shape.csv, summary.json, table.md")
@@ -39,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the 95%% intervals")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--limit", type=int, help="only the first N shapes of each category")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_eval)
 
 
@@ -52,7 +52,7 @@ def run_generate(args: argparse.Namespace) -> int:
     )  # fmt: skip
     summary = generate(
         args.run, args.data, args.split, args.out, categories=args.categories, options=options, device=args.device,
-        limit=args.limit, overwrite=args.overwrite, save_inputs=not args.no_inputs, progress=not args.quiet,
+        limit=args.limit, overwrite=args.overwrite, save_inputs=not args.no_inputs, progress=not args.no_progress,
     )  # fmt: skip
     per_mesh = summary["mean_seconds_per_mesh"]
     timing = f", {per_mesh:.2f} s per mesh (encode + extract)" if per_mesh is not None else ""
@@ -69,7 +69,7 @@ def run_eval(args: argparse.Namespace) -> int:
     summary = evaluate(
         args.meshes, args.data, args.split, args.out, categories=args.categories, n_samples=args.n_samples,
         seed=args.seed, fscore_threshold=args.fscore_threshold, bootstrap=args.bootstrap, limit=args.limit,
-        progress=not args.quiet,
+        progress=not args.no_progress,
     )  # fmt: skip
     print((Path(args.out) / "table.md").read_text(), end="")
     if summary["missing"]:

@@ -59,7 +59,8 @@ def _add_extract_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resolution0", type=int, default=32, help="MISE coarse resolution")
     p.add_argument("--upsampling-steps", type=int, default=2, help="MISE subdivision levels")
     p.add_argument("--dense", type=int, help="evaluate a dense grid of this many cells instead of MISE (e.g. 256)")
-    p.add_argument("--threshold", type=float, default=0.2, help="occupancy probability of the surface")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="occupancy probability of the surface (default: the run's train.threshold, 0.2)")
     p.add_argument("--simplify", type=int, help="decimate meshes to about this many faces")
     p.add_argument("--bf16", action="store_true", help="bfloat16 decoder (faster on AMX CPUs and GPUs)")
     p.add_argument("--foreground-ratio", type=float, default=None,
@@ -93,7 +94,6 @@ def load_reconstructor(args: argparse.Namespace):
 
 
 def run_reconstruct(args: argparse.Namespace) -> int:
-    import logging
     from pathlib import Path
 
     from tqdm import tqdm
@@ -101,8 +101,7 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     from aonet.errors import AonetError
     from aonet.reconstruct import expand_inputs, export_mesh
 
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    if not 0.0 < args.threshold < 1.0:
+    if args.threshold is not None and not 0.0 < args.threshold < 1.0:
         raise AonetError(f"--threshold must be in (0, 1), got {args.threshold}")
     paths, failures = expand_inputs(args.images)
     rec = load_reconstructor(args)
@@ -145,13 +144,11 @@ def run_reconstruct(args: argparse.Namespace) -> int:
 
 
 def run_train_router(args: argparse.Namespace) -> int:
-    import logging
 
     import torch
 
     from aonet.router import train_router
 
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 8)))
     blocks = tuple(int(b) for b in args.blocks.split(","))
     cats = [c.strip() for c in args.categories.split(",")] if args.categories else None
@@ -167,11 +164,8 @@ def run_train_router(args: argparse.Namespace) -> int:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    import logging
 
     from aonet.demo import build_demo, launch
-
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
     from aonet.reconstruct import Reconstructor
 
     main = load_reconstructor(args)

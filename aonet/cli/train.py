@@ -38,7 +38,7 @@ def run_train(args: argparse.Namespace) -> int:
 
     from aonet.checkpoint import load_checkpoint
     from aonet.config import apply_overrides, get_config
-    from aonet.train import LATEST, setup_logging, train
+    from aonet.train import LATEST, train
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -50,7 +50,6 @@ def run_train(args: argparse.Namespace) -> int:
     if args.data:
         cfg.data.root = args.data
     apply_overrides(cfg, args.set)
-    setup_logging()
     run_dir = train(
         cfg, args.out, resume=args.resume, max_steps=args.max_steps, max_time=args.max_time,
         progress=not args.no_progress, sync_bn=not args.no_sync_bn, channels_last=args.channels_last,
@@ -87,11 +86,9 @@ def run_experiment_cmd(args: argparse.Namespace) -> int:
 
     from aonet.experiment import run_experiment
     from aonet.generate import GenerateOptions
-    from aonet.train import setup_logging
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    setup_logging()
     split = lambda s: [x.strip() for x in (s or "").split(",") if x.strip()]  # noqa: E731
     result = run_experiment(
         args.data, args.out, categories=split(args.categories) or None, variants=split(args.variants),
@@ -124,11 +121,9 @@ def run_quickstart_cmd(args: argparse.Namespace) -> int:
     import torch
 
     from aonet.quickstart import FAST, QuickstartSettings, run_quickstart
-    from aonet.train import setup_logging
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    setup_logging()
     settings = FAST if args.fast else QuickstartSettings()
     if args.train_seconds is not None:
         settings = dataclasses.replace(settings, train_seconds=args.train_seconds)

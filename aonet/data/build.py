@@ -29,6 +29,7 @@ from PIL import Image
 from aonet.data.categories import NAMES, SYNSETS, resolve_category
 from aonet.data.render import IMAGE_DIR, Renderer, choy_cameras, input_frame_world_mat
 from aonet.errors import AonetError
+from aonet.fileio import atomic_write_text
 
 #: file extensions read as meshes (through trimesh)
 MESH_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
@@ -387,12 +388,6 @@ def split_models(
     }
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _update_metadata(out: Path, names: dict[str, str]) -> None:
     """Merge {category folder: name} into <out>/metadata.yaml ({id: {id, name}}, ONet's format)."""
     import yaml
@@ -403,7 +398,7 @@ def _update_metadata(out: Path, names: dict[str, str]) -> None:
         meta = yaml.safe_load(path.read_text()) or {}
     for cat, name in names.items():
         meta.setdefault(cat, {"id": cat, "name": name})
-    _write_atomic(path, yaml.safe_dump(meta, sort_keys=True))
+    atomic_write_text(path, yaml.safe_dump(meta, sort_keys=True))
 
 
 def _write_splits(out: Path, jobs: Sequence[_Job], seed: int, fractions: Sequence[float]) -> None:
@@ -416,7 +411,7 @@ def _write_splits(out: Path, jobs: Sequence[_Job], seed: int, fractions: Sequenc
         folder.mkdir(parents=True, exist_ok=True)
         for split, ids in split_models(models, seed, fractions).items():
             done = [m for m in ids if (folder / m).is_dir()]
-            _write_atomic(folder / f"{split}.lst", "".join(f"{m}\n" for m in done))
+            atomic_write_text(folder / f"{split}.lst", "".join(f"{m}\n" for m in done))
 
 
 def parse_shard(text: str) -> tuple[int, int]:

@@ -118,10 +118,6 @@ def _rot_x(angle: float) -> np.ndarray:
     return trimesh.transformations.rotation_matrix(angle, [1.0, 0.0, 0.0])[:3, :3]
 
 
-def _rot_y(angle: float) -> np.ndarray:
-    return trimesh.transformations.rotation_matrix(angle, [0.0, 1.0, 0.0])[:3, :3]
-
-
 def _rot_z(angle: float) -> np.ndarray:
     return trimesh.transformations.rotation_matrix(angle, [0.0, 0.0, 1.0])[:3, :3]
 

@@ -15,6 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from aonet.errors import AonetError
+
 
 class SelfAttention2d(nn.Module):
     """Self-attention block with a residual connection scaled by a learnt gamma.
@@ -29,7 +31,7 @@ class SelfAttention2d(nn.Module):
     def __init__(self, channels: int, *, reduction: int = 8, form: Literal["sagan", "paper"] = "sagan"):
         super().__init__()
         if form not in ("sagan", "paper"):
-            raise ValueError(f"attention form must be 'sagan' or 'paper', got {form!r}")
+            raise AonetError(f"attention form must be 'sagan' or 'paper', got {form!r}")
         inner = max(channels // reduction, 1)
         self.channels, self.form = channels, form
         self.query = nn.Conv2d(channels, inner, 1)

@@ -14,6 +14,8 @@ from typing import Literal
 import torch
 from torch import nn
 
+from aonet.errors import AonetError
+
 
 class ConditionalNorm(nn.Module):
     """Conditional normalisation of features x (B, T, F) by a code c (B, c_dim).
@@ -30,7 +32,7 @@ class ConditionalNorm(nn.Module):
     def __init__(self, c_dim: int, f_dim: int, *, norm: Literal["cbn", "adain"] = "cbn", eps: float = 1e-5):
         super().__init__()
         if norm not in ("cbn", "adain"):
-            raise ValueError(f"norm must be 'cbn' or 'adain', got {norm!r}")
+            raise AonetError(f"norm must be 'cbn' or 'adain', got {norm!r}")
         self.norm, self.eps = norm, eps
         self.gamma = nn.Linear(c_dim, f_dim)
         self.beta = nn.Linear(c_dim, f_dim)

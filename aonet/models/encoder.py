@@ -67,7 +67,7 @@ class ResNetEncoder(nn.Module):
         super().__init__()
         layers = sorted(set(int(i) for i in attention_layers))
         if any(i not in (1, 2, 3, 4) for i in layers):
-            raise ValueError(f"attention_layers must be a subset of 1..4, got {tuple(attention_layers)}")
+            raise AonetError(f"attention_layers must be a subset of 1..4, got {tuple(attention_layers)}")
         self.features = _backbone(width, blocks)
         self.fc = nn.Linear(width * 8, c_dim)
         self.attention = nn.ModuleDict(
