@@ -35,10 +35,14 @@ def render_mesh(mesh: Any, size: int = 160) -> np.ndarray:
 
 
 def _label(image: np.ndarray, text: str) -> np.ndarray:
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw, ImageFont
 
     img = Image.fromarray(image)
-    ImageDraw.Draw(img).text((4, 2), text, fill=(0, 0, 0))
+    try:  # Pillow >= 10.1 ships a scalable default font (the bitmap fallback drops spaces)
+        font = ImageFont.load_default(size=12)
+    except TypeError:
+        font = ImageFont.load_default()
+    ImageDraw.Draw(img).text((4, 2), text, fill=(0, 0, 0), font=font)
     return np.asarray(img)
 
 
