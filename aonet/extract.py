@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -436,3 +437,39 @@ def extract_mesh(
     seconds["total"] = time.perf_counter() - t_start
     stats = {"points_evaluated": int(sum(counts)), "points_per_round": counts, "cells": cells, "seconds": seconds}
     return mesh, stats
+
+
+@dataclass
+class ExtractOptions:
+    """How a model's meshes are extracted (`aonet generate`, `aonet reconstruct`, the demo); ONet's defaults."""
+
+    resolution0: int = 32
+    upsampling_steps: int = 2
+    threshold: float | None = None
+    """Occupancy probability of the surface; None = the run's `train.threshold` (0.2 in every preset)."""
+    dense: int | None = None
+    """Evaluate a full (dense+1)^3 grid instead of MISE."""
+    simplify: int | None = None
+    """Decimate to about this many faces."""
+    refine_steps: int = 0
+    bf16: bool = False
+    """bfloat16 decoder (opt-in; points near the surface are re-checked in fp32, see ModelField)."""
+    chunk: int | None = None
+    """Points per decoder call; None = 4096 on the CPU, 65536 on GPUs."""
+
+    def extract(self, model: Any, code: torch.Tensor, *, tau: float = 0.2,
+                device: torch.device | str | None = None) -> tuple[trimesh.Trimesh, dict[str, Any]]:
+        """Mesh of one code (c_dim,) of `model` (eval mode) -> (mesh, `extract_mesh` stats).
+
+        `tau` is the surface probability used when `threshold` is None (the run's own)."""
+        return extract_mesh(
+            ModelField(model, code, bf16=self.bf16),
+            resolution0=self.resolution0,
+            upsampling_steps=self.upsampling_steps,
+            threshold=self.threshold if self.threshold is not None else tau,
+            dense=self.dense,
+            simplify=self.simplify,
+            refine_steps=self.refine_steps,
+            chunk=self.chunk,
+            device=device,
+        )

@@ -12,7 +12,7 @@ import csv
 import os
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,7 @@ import torch
 import trimesh
 
 from aonet.errors import AonetError
+from aonet.extract import ExtractOptions
 from aonet.fileio import atomic_write_bytes, atomic_write_json
 
 TIMING_FIELDS = (
@@ -28,23 +29,6 @@ TIMING_FIELDS = (
     "seconds_load", "seconds_encode", "seconds_field", "seconds_mise", "seconds_marching_cubes",
     "seconds_simplify", "seconds_refine", "seconds_extract", "seconds_total",
 )  # fmt: skip
-
-
-@dataclass
-class GenerateOptions:
-    """Mesh extraction settings (see `aonet.extract.extract_mesh`); the defaults are ONet's."""
-
-    resolution0: int = 32
-    upsampling_steps: int = 2
-    threshold: float | None = None
-    """Occupancy probability of the surface; None = the run's `train.threshold` (0.2 by default)."""
-    dense: int | None = None
-    simplify: int | None = None
-    refine_steps: int = 0
-    bf16: bool = False
-    """bfloat16 autocast for the decoder (opt-in: the mesh can differ slightly from fp32)."""
-    chunk: int | None = None
-    """Points per decoder call; None = 4096 on the CPU, 65536 on GPUs."""
 
 
 def mesh_path(out_dir: str | os.PathLike, synset: str, model: str) -> Path:
@@ -105,7 +89,7 @@ def generate(
     out_dir: str | os.PathLike = "generation",
     *,
     categories: list[str] | str | None = None,
-    options: GenerateOptions | None = None,
+    options: ExtractOptions | None = None,
     device: str | torch.device | None = None,
     limit: int | None = None,
     overwrite: bool = False,
@@ -134,10 +118,9 @@ def generate(
 
     from aonet.checkpoint import load_model, read_config
     from aonet.data import ShapeNetDataset
-    from aonet.device import select_device
-    from aonet.extract import ModelField, extract_mesh
+    from aonet.device import select_device, synchronize
 
-    options = options or GenerateOptions()
+    options = options or ExtractOptions()
     cfg = read_config(run_dir)
     device = select_device(device)
     model = load_model(run_dir, device=device)
@@ -170,20 +153,9 @@ def generate(
         t1 = time.perf_counter()
         with torch.no_grad():  # not inference_mode: refinement needs the code in autograd-capable form
             code = model.encode(item["image"][None].to(device))[0]
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
+        synchronize(device)
         t2 = time.perf_counter()
-        mesh, stats = extract_mesh(
-            ModelField(model, code, bf16=options.bf16),
-            resolution0=options.resolution0,
-            upsampling_steps=options.upsampling_steps,
-            threshold=threshold,
-            dense=options.dense,
-            simplify=options.simplify,
-            refine_steps=options.refine_steps,
-            chunk=options.chunk,
-            device=device,
-        )
+        mesh, stats = options.extract(model, code, tau=threshold, device=device)
         t3 = time.perf_counter()
         target.parent.mkdir(parents=True, exist_ok=True)
         write_off(mesh, target)

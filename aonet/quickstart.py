@@ -65,7 +65,8 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
     from aonet.config import apply_overrides, get_config
     from aonet.data import build_synthetic
     from aonet.evaluate import evaluate, format_table
-    from aonet.generate import GenerateOptions, generate
+    from aonet.extract import ExtractOptions
+    from aonet.generate import generate
     from aonet.report import write_report, write_shape_grids
     from aonet.train import read_log, train
 
@@ -95,7 +96,7 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
             train(cfg, run, resume=True, progress=progress)
         stage(f"reconstructing the test images with '{variant}'")
         gen = out / "gen" / variant
-        generate(run, data, "test", gen, options=GenerateOptions(resolution0=s.resolution0,
+        generate(run, data, "test", gen, options=ExtractOptions(resolution0=s.resolution0,
                  upsampling_steps=s.upsampling_steps), progress=progress)
         summary = evaluate(gen, data, "test", out / "eval" / variant, n_samples=s.eval_samples, progress=progress)
         label = "no attention" if variant == "none" else f"attention ({variant})"

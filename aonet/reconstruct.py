@@ -21,6 +21,7 @@ import trimesh
 
 from aonet.device import select_device, synchronize
 from aonet.errors import AonetError
+from aonet.extract import ExtractOptions
 from aonet.images import (
     DEFAULT_FOREGROUND_RATIO,
     MAX_PIXELS,
@@ -34,24 +35,6 @@ log = logging.getLogger(__name__)
 
 SINGLE = "default"
 """Key of the only model of a single-run Reconstructor."""
-
-
-@dataclass
-class ExtractOptions:
-    """How meshes are extracted (see `aonet.extract.extract_mesh`)."""
-
-    resolution0: int = 32
-    upsampling_steps: int = 2
-    dense: int | None = None
-    """Evaluate a full (dense+1)^3 grid instead of MISE."""
-    threshold: float | None = None
-    """Occupancy probability tau of the surface; None: each run's own `train.threshold` (0.2 in every preset)."""
-    simplify: int | None = None
-    """Decimate to about this many faces."""
-    refine_steps: int = 0
-    bf16: bool = False
-    """Run the decoder under bfloat16 autocast (faster on CPUs with AMX and on GPUs; mesh may differ slightly)."""
-    chunk: int | None = None
 
 
 @dataclass
@@ -282,13 +265,7 @@ class Reconstructor:
 
     def extract_mesh(self, code: torch.Tensor, key: str = SINGLE) -> tuple[trimesh.Trimesh, dict[str, Any]]:
         """Mesh of one code (c_dim,) with model `key`'s decoder -> (mesh, extract_mesh stats)."""
-        from aonet.extract import ModelField, extract_mesh
-
-        o = self.extract
-        field_fn = ModelField(self.models[key], code, bf16=o.bf16)
-        return extract_mesh(field_fn, resolution0=o.resolution0, upsampling_steps=o.upsampling_steps,
-                            threshold=self.threshold_for(key), dense=o.dense, simplify=o.simplify, refine_steps=o.refine_steps,
-                            chunk=o.chunk, device=self.device)
+        return self.extract.extract(self.models[key], code, tau=self.tau[key], device=self.device)
 
     # ----------------------------------------------------------------------------------------------- public
 

@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     from aonet.data import SYNSETS, build_synthetic
     from aonet.evaluate import format_table
     from aonet.experiment import run_cell
-    from aonet.generate import GenerateOptions
+    from aonet.extract import ExtractOptions
     from aonet.train import setup_logging
 
     torch.set_num_threads(args.threads)
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
             out_dir=out, data_root=str(data), category="all", train_categories=synsets, eval_categories=synsets,
             variant=variant, preset="tiny",
             overrides=[*OVERRIDES, f"train.max_time={args.train_minutes * 60:.0f}"], max_steps=args.steps,
-            generate_options=GenerateOptions(resolution0=32, upsampling_steps=1), limit=None, progress=True,
+            generate_options=ExtractOptions(resolution0=32, upsampling_steps=1), limit=None, progress=True,
         )
         print(f"{variant}: {time.monotonic() - t:.0f} s, mean test IoU "
               f"{cells[variant]['test_mean']['iou']['mean']:.3f}", flush=True)

@@ -94,7 +94,8 @@ def test_generate_and_eval_untrained_end_to_end(tiny_data, untrained_run, tmp_pa
 def test_generate_and_eval_briefly_trained(tiny_data, tmp_path):
     """A tiny model trained for 60 steps (~3 s) puts surfaces near the shapes (untrained: Chamfer-L1 ~0.3)."""
     from aonet.config import get_config
-    from aonet.generate import GenerateOptions, generate
+    from aonet.extract import ExtractOptions
+    from aonet.generate import generate
     from aonet.train import train
 
     cfg = get_config("tiny")
@@ -102,7 +103,7 @@ def test_generate_and_eval_briefly_trained(tiny_data, tmp_path):
     cfg.train.validate_every = 1000
     run = train(cfg, tmp_path / "run", max_steps=60, progress=False, tensorboard=False, n_render=0)
     generate(run, tiny_data, "test", tmp_path / "gen", device="cpu", progress=False,
-             options=GenerateOptions(resolution0=16))  # fmt: skip
+             options=ExtractOptions(resolution0=16))  # fmt: skip
     summary = evaluate(tmp_path / "gen", tiny_data, "test", tmp_path / "eval", n_samples=20_000, bootstrap=100,
                        progress=False)  # fmt: skip
     assert summary["mean"]["chamfer_l1"]["mean"] < 0.2 and summary["mean"]["iou"]["mean"] > 0.0

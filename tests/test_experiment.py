@@ -30,11 +30,11 @@ def tiny_data(tmp_path_factory) -> Path:
 def test_grid_selects_on_validation_writes_tables_and_resumes(tiny_data, tmp_path, monkeypatch):
     from aonet.ensemble import load_manifest
     from aonet.experiment import run_experiment
-    from aonet.generate import GenerateOptions
+    from aonet.extract import ExtractOptions
 
     kw = dict(categories=["chair", "table"], variants=["none", "attn12"], preset="tiny", max_steps=20,
               overrides=["train.validate_every=10"], limit=1, progress=False,
-              generate_options=GenerateOptions(resolution0=16, upsampling_steps=0))
+              generate_options=ExtractOptions(resolution0=16, upsampling_steps=0))
     result = run_experiment(tiny_data, tmp_path / "exp", **kw)
     exp = tmp_path / "exp"
     assert len(result["cells"]) == 4

@@ -44,9 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_generate(args: argparse.Namespace) -> int:
-    from aonet.generate import GenerateOptions, generate
+    from aonet.extract import ExtractOptions
+    from aonet.generate import generate
 
-    options = GenerateOptions(
+    options = ExtractOptions(
         resolution0=args.resolution0, upsampling_steps=args.upsampling_steps, threshold=args.threshold,
         dense=args.dense, simplify=args.simplify, refine_steps=args.refine_steps, bf16=args.bf16, chunk=args.chunk,
     )  # fmt: skip

@@ -72,8 +72,9 @@ def _add_extract_args(p: argparse.ArgumentParser) -> None:
 
 
 def _options(args: argparse.Namespace) -> dict:
+    from aonet.extract import ExtractOptions
     from aonet.images import DEFAULT_FOREGROUND_RATIO
-    from aonet.reconstruct import ExtractOptions, ImageOptions
+    from aonet.reconstruct import ImageOptions
 
     ratio = args.foreground_ratio
     ratio = DEFAULT_FOREGROUND_RATIO if ratio is None else (None if ratio == 0 else ratio)

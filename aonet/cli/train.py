@@ -85,7 +85,7 @@ def run_experiment_cmd(args: argparse.Namespace) -> int:
     import torch
 
     from aonet.experiment import run_experiment
-    from aonet.generate import GenerateOptions
+    from aonet.extract import ExtractOptions
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -94,7 +94,7 @@ def run_experiment_cmd(args: argparse.Namespace) -> int:
         args.data, args.out, categories=split(args.categories) or None, variants=split(args.variants),
         extra_variants=split(args.extra_variants), all_class=args.all_class, preset=args.preset,
         overrides=args.set, max_steps=args.max_steps, limit=args.limit, router=args.router,
-        generate_options=GenerateOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps),
+        generate_options=ExtractOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps),
         progress=not args.no_progress,
     )
     print(f"selected variants: {result['selected']}")
