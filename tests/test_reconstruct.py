@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from helpers import bomb_png
 from PIL import Image
 
 import aonet
@@ -27,16 +28,6 @@ def photo(colour=(200, 30, 30), box=(30, 40, 110, 160), size=(200, 180)) -> np.n
     return a
 
 
-def bomb_png(width: int = 20000, height: int = 20000) -> bytes:
-    """A tiny PNG whose header claims width x height pixels (a decompression bomb's header)."""
-    import struct
-    import zlib
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-
-    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b"")
 
 
 def make_run(path, seed: int = 0, preset: str = "tiny"):

@@ -42,14 +42,7 @@ def tiny_data(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One thread in every process: bit-exact comparisons need the same reduction order in each, and on a
-    shared 2-core machine more threads than free cores makes oneDNN/OpenMP many times slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tiny_cfg(root: Path, **train):
