@@ -76,7 +76,12 @@ def test_head_on_trained_encoder(data_root, tmp_path):
 
 
 @pytest.mark.slow
-def test_router_learns_synthetic_categories(data_root, tmp_path):
-    report = train_router(data_root, tmp_path / "router", steps=300, batch_size=16, width=8, img_size=32,
+def test_router_learns_synthetic_categories(tmp_path):
+    from aonet.data import build_synthetic
+
+    root = tmp_path / "syn"  # 12 shapes per category: 2 unseen test shapes each (the module fixture has 1)
+    build_synthetic(root, ["chair", "airplane"], shapes_per_category=12, n_views=4, img_size=64, n_points=500,
+                    n_surface=500, supersample=1, progress=False)
+    report = train_router(root, tmp_path / "router", steps=300, batch_size=16, width=8, img_size=32,
                           progress=False, device="cpu")
     assert report.accuracy == 1.0, report.table()
