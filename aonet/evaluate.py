@@ -13,7 +13,6 @@ import csv
 import math
 import os
 import time
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -268,15 +267,7 @@ def evaluate(
     if not Path(meshes_dir).is_dir():
         raise FileNotFoundError(f"{meshes_dir}: no such meshes folder")
     dataset = ShapeNetDataset(data_root, split, categories, n_points=1, random_view=False)
-    shapes = dataset.models
-    if limit is not None:
-        taken: Counter[str] = Counter()
-        kept = []
-        for synset, model in shapes:
-            if taken[synset] < limit:
-                taken[synset] += 1
-                kept.append((synset, model))
-        shapes = kept
+    shapes = [dataset.models[i] for i in dataset.first_per_category(limit)]
     if not shapes:
         raise AonetError(f"{data_root}: split {split!r} has no shapes")
     rows: list[dict[str, Any]] = []

@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import os
 import time
-from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -126,14 +125,7 @@ def generate(
     model = load_model(run_dir, device=device)
     threshold = cfg.train.threshold if options.threshold is None else options.threshold
     dataset = ShapeNetDataset(data_root, split, categories, img_size=cfg.data.img_size, n_points=1, random_view=False)
-    indices = list(range(len(dataset)))
-    if limit is not None:
-        taken: Counter[str] = Counter()
-        indices = []
-        for i, (synset, _) in enumerate(dataset.models):
-            if taken[synset] < limit:
-                taken[synset] += 1
-                indices.append(i)
+    indices = dataset.first_per_category(limit)
     if not indices:
         raise AonetError(f"{data_root}: split {split!r} has no shapes")
     out = Path(out_dir)

@@ -287,6 +287,18 @@ class ShapeNetDataset(Dataset):
     def __len__(self) -> int:
         return len(self.models)
 
+    def first_per_category(self, limit: int | None) -> list[int]:
+        """Indices of the first `limit` shapes of each category, in dataset order (all indices if None)."""
+        if limit is None:
+            return list(range(len(self.models)))
+        taken: dict[str, int] = {}
+        kept = []
+        for i, (synset, _) in enumerate(self.models):
+            if taken.get(synset, 0) < limit:
+                taken[synset] = taken.get(synset, 0) + 1
+                kept.append(i)
+        return kept
+
     def __getitem__(self, idx: int) -> dict[str, Any]:
         if not 0 <= idx < len(self.models):
             raise IndexError(f"index {idx} out of range for {len(self.models)} models")
