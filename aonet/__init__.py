@@ -20,7 +20,7 @@ _EXPORTS = {
     "Config": "aonet.config",
     "ModelConfig": "aonet.config",
     "AonetError": "aonet.errors",
-    "train": "aonet.train",
+    "train": "aonet.training",
     "Reconstructor": "aonet.reconstruct",
 }
 

@@ -2,11 +2,11 @@
 
 For every category and every variant (none / attn12 / attn34 by default) a model is trained on that category
 alone, its test meshes are generated and scored. Per category the variant with the best *validation* score
-(the network's IoU at tau on the val points at its best checkpoint, logged by `aonet.train`; never the test
+(the network's IoU at tau on the val points at its best checkpoint, logged by `aonet.training`; never the test
 split) joins the ensemble. Optional extra per-category variants (attn1234, adain) and one all-class model per
 variant feed the ablation table. Writes, under `out_dir`:
 
-    runs/<category>/<variant>/, runs/all/<variant>/   training runs (aonet.train)
+    runs/<category>/<variant>/, runs/all/<variant>/   training runs (aonet.training)
     gen/<cell>/, eval/<cell>/                         aonet.generate / aonet.evaluate outputs on test
     cells/<cell>.json                                 a finished cell's results (finished cells are skipped)
     table1.{md,csv}  ours (ensemble) beside the published 3D-R2N2 / Pix2Mesh / ONet / Salvi et al. numbers
@@ -61,7 +61,7 @@ def _cell_name(category: str, variant: str) -> str:
 
 def _val_score(run_dir: Path) -> float:
     """The network's val IoU at the run's best checkpoint (the selection criterion)."""
-    from aonet.train import read_log
+    from aonet.training import read_log
 
     summary = json.loads((run_dir / "summary.json").read_text())
     vals = [e for e in read_log(run_dir, "val") if e["step"] == summary["best_step"]]
@@ -87,7 +87,7 @@ def run_cell(
     from aonet.config import apply_overrides, get_config
     from aonet.evaluate import evaluate
     from aonet.generate import generate
-    from aonet.train import train
+    from aonet.training import train
 
     name = _cell_name(category, variant)
     cell_file = out_dir / "cells" / f"{name}.json"

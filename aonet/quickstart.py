@@ -68,7 +68,7 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
     from aonet.extract import ExtractOptions
     from aonet.generate import generate
     from aonet.report import write_report, write_shape_grids
-    from aonet.train import read_log, train
+    from aonet.training import read_log, train
 
     s = settings or QuickstartSettings()
     out = Path(out_dir)

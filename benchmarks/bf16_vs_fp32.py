@@ -33,7 +33,7 @@ def main() -> None:
     from aonet.data import ShapeNetDataset, build_synthetic
     from aonet.extract import ModelField, extract_mesh
     from aonet.metrics import inside_mesh, iou
-    from aonet.train import train
+    from aonet.training import train
 
     root = Path(args.out)
     data, run = root / "data", root / "run"

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     from aonet.evaluate import format_table
     from aonet.experiment import run_cell
     from aonet.extract import ExtractOptions
-    from aonet.train import setup_logging
+    from aonet.log import setup_logging
 
     torch.set_num_threads(args.threads)
     setup_logging()

@@ -120,7 +120,7 @@ _ORIGINAL_CBN_FORWARD = None
 def time_steps(model: nn.Module, *, batch: int, points: int, img: int, amp: str, channels_last: bool,
                reps: int, warmup: int = 1) -> list[float]:
     """Seconds per optimizer step (forward + loss + backward + Adam) for `reps` steps after `warmup`."""
-    from aonet.train import occupancy_loss
+    from aonet.training import occupancy_loss
 
     torch.manual_seed(0)
     images = torch.rand(batch, 3, img, img)
@@ -182,7 +182,7 @@ def bench_data(args) -> float:
     from torch.utils.data import DataLoader
 
     from aonet.data import ShapeNetDataset, build_synthetic
-    from aonet.train import StepBatchSampler, _TrainItems
+    from aonet.training import StepBatchSampler, _TrainItems
 
     root = Path(args.data_root) if args.data_root else Path(tempfile.gettempdir()) / "aonet_bench_data"
     if not (root / "metadata.yaml").is_file():
@@ -209,7 +209,7 @@ def loss_curves(steps: int) -> dict[str, list[float]]:
     """fp32 vs bf16 + channels-last loss curves of the tiny preset on a tiny synthetic set (same seed)."""
     from aonet.config import get_config
     from aonet.data import build_synthetic
-    from aonet.train import read_log, train
+    from aonet.training import read_log, train
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "data"

@@ -96,7 +96,7 @@ def test_generate_and_eval_briefly_trained(tiny_data, tmp_path):
     from aonet.config import get_config
     from aonet.extract import ExtractOptions
     from aonet.generate import generate
-    from aonet.train import train
+    from aonet.training import train
 
     cfg = get_config("tiny")
     cfg.data.root = str(tiny_data)

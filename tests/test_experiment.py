@@ -46,8 +46,8 @@ def test_grid_selects_on_validation_writes_tables_and_resumes(tiny_data, tmp_pat
         load_manifest(exp / "ensemble.json")
 
     # resumable: finished cells are not retrained
-    import aonet.train
+    import aonet.training
 
-    monkeypatch.setattr(aonet.train, "train", lambda *a, **k: pytest.fail("retrained a finished cell"))
+    monkeypatch.setattr(aonet.training, "train", lambda *a, **k: pytest.fail("retrained a finished cell"))
     again = run_experiment(tiny_data, tmp_path / "exp", **kw)
     assert again["selected"] == result["selected"]

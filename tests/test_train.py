@@ -17,7 +17,7 @@ import torch
 from aonet.checkpoint import load_checkpoint, load_model
 from aonet.config import get_config
 from aonet.errors import AonetError
-from aonet.train import (
+from aonet.training import (
     LATEST,
     StepBatchSampler,
     TrainingDiverged,
@@ -316,7 +316,7 @@ def test_torch_compile_matches_eager(tiny_data, tmp_path):
 def test_rendered_predictions_grid(tiny_data):
     from aonet.data import ShapeNetDataset
     from aonet.models import build_model
-    from aonet.train import render_predictions
+    from aonet.training import render_predictions
 
     ds = ShapeNetDataset(tiny_data, "val", img_size=64, n_points=16, with_points_iou=True)
     grid = render_predictions(build_model(get_config("tiny").model), [ds[0], ds[1]], resolution=32)

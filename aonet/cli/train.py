@@ -38,7 +38,7 @@ def run_train(args: argparse.Namespace) -> int:
 
     from aonet.checkpoint import load_checkpoint
     from aonet.config import apply_overrides, get_config
-    from aonet.train import LATEST, train
+    from aonet.training import LATEST, train
 
     if args.threads:
         torch.set_num_threads(args.threads)

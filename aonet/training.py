@@ -51,7 +51,7 @@ from aonet.device import select_device
 from aonet.errors import AonetError
 from aonet.fileio import atomic_write_text
 
-log = logging.getLogger("aonet.train")
+log = logging.getLogger("aonet.training")
 
 LATEST = Path("checkpoints") / "latest.safetensors"
 LOG_FILE = "log.jsonl"
