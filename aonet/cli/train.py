@@ -22,6 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-time", type=float, help="stop after this many seconds of this invocation")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides, e.g. train.lr=1e-3 train.amp=bf16 data.workers=2")
+    p.add_argument("--device", help="auto (cuda > mps > cpu), cpu, cuda, cuda:1, mps (sets train.device)")
     p.add_argument("--threads", type=int, help="torch CPU threads per process (default: torch's choice)")
     p.add_argument("--channels-last", action="store_true", help="channels-last encoder (faster with bf16 on CPU)")
     p.add_argument("--no-sync-bn", action="store_true", help="under DDP, keep per-process BatchNorm statistics")
@@ -36,7 +37,7 @@ def run_train(args: argparse.Namespace) -> int:
 
     import torch
 
-    from aonet.checkpoint import load_checkpoint
+    from aonet.checkpoint import read_config
     from aonet.config import apply_overrides, get_config
     from aonet.training import LATEST, train
 
@@ -44,11 +45,13 @@ def run_train(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     latest = Path(args.out) / LATEST
     if args.resume and args.preset is None and latest.is_file():
-        cfg = load_checkpoint(latest).config
+        cfg = read_config(latest)
     else:
         cfg = get_config(args.preset or "onet")
     if args.data:
         cfg.data.root = args.data
+    if args.device:
+        cfg.train.device = args.device
     apply_overrides(cfg, args.set)
     run_dir = train(
         cfg, args.out, resume=args.resume, max_steps=args.max_steps, max_time=args.max_time,
