@@ -51,3 +51,15 @@ def synchronize(device: torch.device) -> None:
         torch.cuda.synchronize(device)
     elif device.type == "mps":
         torch.mps.synchronize()
+
+
+def fast_bf16(device: torch.device | str) -> bool:
+    """Whether bfloat16 matrix products are markedly faster than float32 here: a CUDA GPU with bf16 support, or
+    a CPU with AMX tiles (Intel Sapphire Rapids and later). MPS and older CPUs: False."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        amx = getattr(torch.cpu, "_is_amx_tile_supported", None)  # private in torch 2.x; absent -> assume no AMX
+        return bool(amx is not None and amx())
+    return False

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import trimesh
 
+from aonet.device import fast_bf16
 from aonet.errors import AonetError
 
 Field = Callable[[torch.Tensor], torch.Tensor]
@@ -59,30 +60,34 @@ class ModelField:
         model: object with `decode(points (B, T, 3), code (B, c_dim)) -> logits (B, T)` (an OccupancyNetwork in
             eval mode).
         code: (c_dim,) or (1, c_dim) latent code of one shape, from `model.encode`.
-        bf16: run the decoder under CPU/CUDA bfloat16 autocast (faster where the decoder's matrix products use
-            AMX / tensor cores). Opt-in: the values differ slightly from fp32.
+        bf16: run the decoder's 256x256 matrix products in bfloat16 (AMX CPUs, GPUs: ~3x faster decoding).
         check_bf16: with `bf16`, recompute in fp32 every point whose bf16 logit lies within a margin of the
-            surface level (`level`, which `extract_mesh` sets): the margin is 4x the largest bf16 error measured
-            on the first 4096 points of the first call. Wherever the bf16 error stays under that margin, every
+            surface level (`level`, which `extract_mesh` sets): the margin is `margin_factor` (2) times the
+            largest bf16 error measured on the first 4096 points of the first call. Wherever the bf16 error stays under that margin, every
             inside/outside decision (so MISE's refinement and the mesh topology) is the fp32 one and vertices
-            move by a fraction of a cell at most. Costs little for trained (steep) fields; for nearly flat fields
-            (random weights) most points get recomputed.
+            move by a fraction of a cell at most. Costs little for trained (steep) fields; on nearly flat fields
+            (random weights) most points would be recomputed, so once more than half of the points so far needed
+            them the field switches to plain fp32 for good (`bf16` becomes False).
 
     Attributes:
         level: logit of the surface (None: no check). points_rechecked: points recomputed in fp32 so far.
     """
 
-    def __init__(self, model: Any, code: torch.Tensor, *, bf16: bool = False, check_bf16: bool = True) -> None:
+    def __init__(
+        self, model: Any, code: torch.Tensor, *, bf16: bool = False, check_bf16: bool = True, margin_factor: float = 2.0
+    ) -> None:
         self.model = model
+        self.margin_factor = margin_factor
         self.code = code.reshape(1, -1)
         self.device = self.code.device
         self.bf16 = bf16
         self.check_bf16 = check_bf16
         self.level: float | None = None
         self.margin: float | None = None
+        self.points_checked = 0
         self.points_rechecked = 0
         # An eval-mode CBN decoder specialised to this code (aonet.models.decoder.FoldedDecoder): same logits,
-        # fewer passes, and in bf16 the whole network runs in bf16. Other models go through model.decode.
+        # fewer passes. Other models go through model.decode (under autocast for bf16).
         self._folded: dict[bool, Any] = {}
         decoder = getattr(model, "decoder", None)
         if hasattr(decoder, "fold") and not decoder.training and getattr(decoder.norm, "bn", None) is not None:
@@ -101,21 +106,30 @@ class ModelField:
         return self.model.decode(padded[None], self.code)[0, :n]
 
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
-        """(N, 3) points -> (N,) logits."""
-        if not self.bf16:
-            return self._decode(points, bf16=False)
-        logits = self._decode(points, bf16=True)
-        if not self.check_bf16 or self.level is None or len(points) == 0:
+        """(N, 3) points -> (N,) logits; differentiable in the points (fp32 `model.decode`) when they require grad."""
+        if points.requires_grad and torch.is_grad_enabled():  # refinement: the folded decoder has no autograd
+            return self.model.decode(points[None], self.code)[0]
+        return self.evaluate(points, chunk=max(len(points), 1))
+
+    def evaluate(self, points: torch.Tensor, *, chunk: int) -> torch.Tensor:
+        """(N, 3) points on the field's device -> (N,) logits, decoding `chunk` points per call; with bf16 and a
+        level set, the near-surface points of all chunks are re-checked in fp32 together (few, full calls)."""
+        bf16 = self.bf16
+        logits = torch.cat([self._decode(points[i : i + chunk], bf16) for i in range(0, len(points), chunk)])
+        if not bf16 or not self.check_bf16 or self.level is None or len(points) == 0:
             return logits
         if self.margin is None:
             probe = min(len(points), 4096)
             error = (self._decode(points[:probe], bf16=False) - logits[:probe]).abs().max()
-            self.margin = max(4.0 * float(error), 1e-4)
-        near = (logits - self.level).abs() < self.margin
-        if bool(near.any()):
-            logits = logits.clone()
-            logits[near] = self._decode(points[near], bf16=False).to(logits.dtype)
-            self.points_rechecked += int(near.sum())
+            self.margin = max(self.margin_factor * float(error), 1e-4)
+        near = ((logits - self.level).abs() < self.margin).nonzero().squeeze(1)
+        self.points_checked += len(points)
+        self.points_rechecked += len(near)
+        for i in range(0, len(near), chunk):
+            index = near[i : i + chunk]
+            logits[index] = self._decode(points[index], bf16=False).to(logits.dtype)
+        if self.points_checked >= 8192 and 2 * self.points_rechecked > self.points_checked:
+            self.bf16 = False  # a flat field: checking costs more than fp32
         return logits
 
 
@@ -140,6 +154,9 @@ def evaluate_field(
     """
     out = np.empty(len(points), dtype=np.float64)
     with torch.inference_mode():
+        if isinstance(field, ModelField):  # chunks itself, so that its fp32 re-checks are batched
+            out[:] = field.evaluate(points.to(device or points.device), chunk=chunk).float().cpu().numpy()
+            return out
         for start in range(0, len(points), chunk):
             part = points[start : start + chunk]
             if device is not None:
@@ -452,8 +469,9 @@ class ExtractOptions:
     simplify: int | None = None
     """Decimate to about this many faces."""
     refine_steps: int = 0
-    bf16: bool = False
-    """bfloat16 decoder (opt-in; points near the surface are re-checked in fp32, see ModelField)."""
+    bf16: bool | None = None
+    """bfloat16 decoder matmuls with points near the surface re-checked in fp32 (see ModelField); None = where
+    bf16 is fast (`aonet.device.fast_bf16`: AMX CPUs, CUDA GPUs), False = plain fp32."""
     chunk: int | None = None
     """Points per decoder call; None = 4096 on the CPU, 65536 on GPUs."""
 
@@ -463,7 +481,7 @@ class ExtractOptions:
 
         `tau` is the surface probability used when `threshold` is None (the run's own)."""
         return extract_mesh(
-            ModelField(model, code, bf16=self.bf16),
+            ModelField(model, code, bf16=fast_bf16(code.device) if self.bf16 is None else self.bf16),
             resolution0=self.resolution0,
             upsampling_steps=self.upsampling_steps,
             threshold=self.threshold if self.threshold is not None else tau,

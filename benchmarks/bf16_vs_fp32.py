@@ -51,7 +51,9 @@ def main() -> None:
     model = aonet.load_model(run)
     ds = ShapeNetDataset(data, "test", img_size=cfg.data.img_size)
     points = np.random.default_rng(0).uniform(-0.55, 0.55, (100_000, 3))
-    variants = {"fp32": {}, "bf16 checked (--bf16)": {"bf16": True}, "bf16 unchecked": {"bf16": True, "check_bf16": False}}
+    variants = {"fp32 (--no-bf16)": {}, "bf16 checked (default on AMX)": {"bf16": True},
+                "bf16 checked, margin x4": {"bf16": True, "margin_factor": 4.0},
+                "bf16 unchecked": {"bf16": True, "check_bf16": False}}
     print("| shape | path | s per mesh | points | re-checked in fp32 | IoU vs fp32 mesh |")
     print("|---|---|---:|---:|---:|---:|")
     for i in range(min(args.shapes, len(ds))):

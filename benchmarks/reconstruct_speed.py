@@ -1,11 +1,13 @@
 """Photo-to-mesh speed: one 137-px image -> mesh with the full-size model (ONet ResNet-18 + CBN decoder).
 
 Prints cold start (imports, model load, first reconstruction) and warm per-image time (median of --reps after
-warm-up) with the per-stage split, for fp32 and (with --bf16) bfloat16 decoding. Without --run the model has
+warm-up) with the per-stage split, for the default precision (bf16 with fp32 re-checks where bf16 is fast, see
+`aonet.extract.ModelField`) and plain fp32 (`--no-bf16`). Without --run the model has
 random weights with the decoder's output bias shifted so that about 30% of the box is occupied, so MISE refines
-a real surface (a trained model's chair has more surface, hence more points: pass --run for real numbers).
+a real surface; such a random field is nearly flat, so the bf16 re-check gives up and decodes in fp32 (pass
+--run with a trained model for the numbers a user sees).
 
-    .venv/bin/python benchmarks/reconstruct_speed.py [--run RUN] [--preset onet] [--threads 2] [--reps 5] [--bf16]
+    .venv/bin/python benchmarks/reconstruct_speed.py [--run RUN] [--preset onet] [--threads 2] [--reps 5]
 """
 
 from __future__ import annotations
@@ -42,7 +44,6 @@ def main() -> None:
     p.add_argument("--preset", default="onet", help="preset when no --run is given")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--reps", type=int, default=5)
-    p.add_argument("--bf16", action="store_true", help="also time bfloat16 decoding")
     p.add_argument("--device", default="auto")
     args = p.parse_args()
 
@@ -78,13 +79,13 @@ def main() -> None:
     print(f"cold start: imports {t_imports:.2f} s + load {t_load:.2f} s + first image {t_first:.2f} s "
           f"= {t_imports + t_load + t_first:.2f} s  (mesh {len(first.mesh.faces):,} faces, "
           f"{first.stats['points_evaluated']:,} points)")
-    for bf16 in (False, True) if args.bf16 else (False,):
+    for bf16 in (None, False):
         rec.extract.bf16 = bf16
         rec.run(image)  # warm-up
         results = [rec.run(image) for _ in range(args.reps)]
         med = {k: statistics.median(r.timings[k] for r in results) for k in results[0].timings}
         stages = ", ".join(f"{k} {med[k] * 1000:.0f} ms" for k in ("prepare", "encode", "field", "marching_cubes"))
-        print(f"warm {'bf16' if bf16 else 'fp32'}: {med['total']:.3f} s per image (median of {args.reps}; "
+        print(f"warm {'default' if bf16 is None else 'fp32 (--no-bf16)'}: {med['total']:.3f} s per image (median of {args.reps}; "
               f"min {min(r.timings['total'] for r in results):.3f} s): {stages}, other extraction "
               f"{(med['extract'] - med['field'] - med['marching_cubes']) * 1000:.0f} ms")
 

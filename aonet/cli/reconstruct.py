@@ -62,7 +62,9 @@ def _add_extract_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threshold", type=float, default=None,
                    help="occupancy probability of the surface (default: the run's train.threshold, 0.2)")
     p.add_argument("--simplify", type=int, help="decimate meshes to about this many faces")
-    p.add_argument("--bf16", action="store_true", help="bfloat16 decoder (faster on AMX CPUs and GPUs)")
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
+                   help="bfloat16 decoder matmuls, near-surface points re-checked in fp32 (default: on where bf16 is "
+                        "fast: AMX CPUs, CUDA GPUs; --no-bf16: plain fp32)")
     p.add_argument("--foreground-ratio", type=float, default=None,
                    help="object's longest side over the image side after recentring (default 0.8; 0 = keep framing)")
     p.add_argument("--background", default="auto", choices=("auto", "remove", "keep"),

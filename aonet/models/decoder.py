@@ -123,8 +123,12 @@ class FoldedDecoder(nn.Module):
     Every CBN becomes a per-channel scale/shift computed once from c; the CBN after each block's fc_0 is folded
     into fc_0's weights (no ReLU between them); the biases added to the residual stream (fc_p's, each fc_1's)
     are carried as one offset folded into the next shift, and the residual add is fused into fc_1's matmul.
-    Per block that leaves one multiply-add, two matmuls and two in-place ReLUs, which with
-    `dtype=torch.bfloat16` run on the CPU's matrix units (AMX) or tensor cores.
+    Per block that leaves one multiply-add, two matmuls and two in-place ReLUs.
+
+    With `dtype=torch.bfloat16` the two 256x256 matmuls of each block run in bf16 (AMX on recent x86 CPUs,
+    tensor cores on GPUs) while the point coordinates, the residual stream, the scale/shifts and the output layer
+    stay float32: rounding the coordinates or the stream to bf16 (8-bit mantissa; 0.002 in coordinates is a
+    quarter of a 128^3 cell) doubled the logit error for ~10% of the time.
     Built by `OccupancyDecoder.fold(c)`; call it with points (N, 3) -> logits (N,).
     """
 
@@ -140,7 +144,7 @@ class FoldedDecoder(nn.Module):
             scale = norm.gamma(c)[0] * torch.rsqrt(norm.bn.running_var + norm.eps)
             return scale, norm.beta(c)[0] - norm.bn.running_mean * scale
 
-        def buffer(t: torch.Tensor) -> nn.Parameter:
+        def buffer(t: torch.Tensor, dtype: torch.dtype = torch.float32) -> nn.Parameter:
             return nn.Parameter(t.detach().to(dtype).contiguous(), requires_grad=False)
 
         self.dtype = dtype
@@ -152,9 +156,9 @@ class FoldedDecoder(nn.Module):
             s1, t1 = affine(block.norm_1)
             self.s0.append(buffer(s0))
             self.t0.append(buffer(t0 + s0 * offset))
-            self.w0.append(buffer((block.fc_0.weight * s1[:, None]).t()))  # (in, out) for x @ w
-            self.b0.append(buffer(block.fc_0.bias * s1 + t1))
-            self.w1.append(buffer(block.fc_1.weight.t()))
+            self.w0.append(buffer((block.fc_0.weight * s1[:, None]).t(), dtype))  # (in, out) for x @ w
+            self.b0.append(buffer(block.fc_0.bias * s1 + t1, dtype))
+            self.w1.append(buffer(block.fc_1.weight.t(), dtype))
             offset = offset + block.fc_1.bias
         s, t = affine(decoder.norm)
         self.s, self.t = buffer(s), buffer(t + s * offset)
@@ -163,10 +167,13 @@ class FoldedDecoder(nn.Module):
     @torch.no_grad()
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """points (N, 3) -> logits (N,) float32."""
-        net = points.to(self.dtype) @ self.w_p  # (N, hidden), residual stream without its biases
+        net = points.float() @ self.w_p  # (N, hidden) float32 residual stream, without its biases
         for s0, t0, w0, b0, w1 in zip(self.s0, self.t0, self.w0, self.b0, self.w1, strict=True):
-            h = torch.addcmul(t0, net, s0).relu_()
+            h = torch.addcmul(t0, net, s0).relu_().to(self.dtype)
             h = torch.addmm(b0, h, w0).relu_()
-            net = torch.addmm(net, h, w1)  # residual add fused into the matmul
+            if self.dtype == torch.float32:
+                net = torch.addmm(net, h, w1)  # residual add fused into the matmul
+            else:
+                net += h @ w1
         h = torch.addcmul(self.t, net, self.s).relu_()
-        return torch.addmm(self.b_out, h, self.w_out).squeeze(-1).float()
+        return torch.addmm(self.b_out, h, self.w_out).squeeze(-1)
