@@ -3,7 +3,10 @@ silent fallback when a device was asked for explicitly."""
 
 from __future__ import annotations
 
+import ctypes
 import logging
+import os
+import sys
 
 import torch
 
@@ -63,3 +66,25 @@ def fast_bf16(device: torch.device | str) -> bool:
         amx = getattr(torch.cpu, "_is_amx_tile_supported", None)  # private in torch 2.x; absent -> assume no AMX
         return bool(amx is not None and amx())
     return False
+
+
+def keep_freed_memory() -> bool:
+    """Make glibc's malloc keep freed memory for reuse instead of returning it to the OS at once.
+
+    PyTorch's CPU allocator calls malloc/free for every tensor, and glibc serves each block of 32 MiB or more
+    (one bf16 activation of the decoder at batch 32 x 2048 points x 256 channels) with fresh mmap pages: the
+    first touch of every page is a page fault, ~9 ms per such tensor on the 2-core reference machine and about a
+    third of a decoder training step. After this call (M_MMAP_MAX = 0, trim threshold 2 GiB, top pad 256 MiB)
+    large blocks come from the heap and freed ones are reused. Process-wide and cheap to call again; the
+    process keeps its peak heap until it exits. Linux with glibc only: returns False, changing nothing,
+    elsewhere or when the environment sets AONET_KEEP_FREED_MEMORY=0.
+    """
+    if os.environ.get("AONET_KEEP_FREED_MEMORY", "1") == "0" or not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):  # not glibc (e.g. musl)
+        return False
+    m_trim_threshold, m_top_pad, m_mmap_max = -1, -2, -4  # <malloc.h>
+    settings = ((m_mmap_max, 0), (m_trim_threshold, 2**31 - 1), (m_top_pad, 256 << 20))
+    return all(mallopt(option, value) == 1 for option, value in settings)

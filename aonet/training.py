@@ -47,7 +47,7 @@ from aonet.checkpoint import (
     set_rng_state,
 )
 from aonet.config import Config, config_to_dict
-from aonet.device import select_device
+from aonet.device import keep_freed_memory, select_device
 from aonet.errors import AonetError
 from aonet.fileio import atomic_write_text
 
@@ -468,6 +468,8 @@ def train(
         torch.cuda.set_device(device)
     if tc.amp == "fp16" and device.type != "cuda":
         raise AonetError(f"train.amp=fp16 needs CUDA (device is {device.type}); use train.amp=bf16 or none")
+    if device.type == "cpu" and keep_freed_memory():  # large activations reuse heap pages (see its docstring)
+        log.debug("aonet: glibc malloc tuned to keep freed memory")
     own_group = False
     if distributed:
         import torch.distributed as dist

@@ -2,13 +2,15 @@
 
 Measures, for one optimizer step (forward, BCE loss, backward, Adam):
   onet-style-fp32   an ONet-style reference written here: ResNet-18 + Conv1d CBN decoder on (B, C, T)
-  aonet-fp32        aonet's model (Linear decoder on (B, T, C)), float32
+  aonet-fp32        aonet's model (Linear decoder on (B, T, C), CBN + ReLU as one autograd node), float32
   aonet-bf16        bf16 autocast
   aonet-bf16-cl     bf16 autocast + channels-last encoder (what `aonet train --channels-last --set
                     train.amp=bf16` runs)
-  aonet-bf16-cl-fusedcbn  the same with a fused conditional-BN forward patched in (a proposal; see
-                    `fused_cbn_forward`; aonet's model files are not changed)
   aonet-bf16-cl-compile   the same under torch.compile (opt-in: --compile; compiling takes minutes on 2 cores)
+first with glibc's default allocator, then with `aonet.device.keep_freed_memory()` (which `aonet.train`
+calls on the CPU): "+keep-freed" rows, the ONet-style reference included so that its ratio can be read both
+ways. The ratio the training issue asks for is aonet as `aonet train` runs it ("aonet-bf16-cl +keep-freed")
+against the ONet-style fp32 step as ONet runs it ("onet-style-fp32", default allocator);
 then the data pipeline (ShapeNetDataset at 224 px / 2048 points through a DataLoader with --workers) in
 samples/s against the fastest model path's samples/s, and optionally (--curve N) the loss curves of the
 bf16 + channels-last path and fp32 over N steps of the tiny preset on a tiny synthetic set.
@@ -87,33 +89,6 @@ class OnetStyleNetwork(nn.Module):
         return self.fc_out(F.relu(self.bn(net, c))).squeeze(1)
 
 
-# ------------------------------------------------------------------------------------------ fused-CBN probe
-
-
-def fused_cbn_forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """A *proposal* for aonet.models.decoder.ConditionalNorm in training mode, timed here only (the model files
-    are not changed): one var_mean pass for the batch statistics, then gamma(c) * (x - mean) / std + beta(c)
-    folded into a per-sample scale and shift applied by one addcmul, instead of BatchNorm's normalise pass
-    followed by a separate multiply and add. Same function; running statistics updated as BatchNorm does."""
-    if self.bn is None or not self.training:
-        return _ORIGINAL_CBN_FORWARD(self, x, c)
-    gamma = self.gamma(c)[:, None]  # (B, 1, F)
-    beta = self.beta(c)[:, None]
-    var, mean = torch.var_mean(x.reshape(-1, x.shape[-1]), dim=0, correction=0)  # (F,)
-    with torch.no_grad():
-        n = x.numel() // x.shape[-1]
-        m = self.bn.momentum
-        self.bn.running_mean.mul_(1 - m).add_(mean.float(), alpha=m)
-        self.bn.running_var.mul_(1 - m).add_(var.float() * (n / (n - 1)), alpha=m)
-        self.bn.num_batches_tracked += 1
-    scale = gamma * torch.rsqrt(var + self.eps)  # (B, 1, F)
-    shift = beta - mean * scale
-    return torch.addcmul(shift, x, scale)
-
-
-_ORIGINAL_CBN_FORWARD = None
-
-
 # ------------------------------------------------------------------------------------------ timing
 
 
@@ -145,23 +120,28 @@ def time_steps(model: nn.Module, *, batch: int, points: int, img: int, amp: str,
 
 
 def bench_models(args) -> dict[str, float]:
+    from aonet.device import keep_freed_memory
     from aonet.models import build_model
 
     shape = dict(batch=args.batch, points=args.points, img=args.img, reps=args.reps)
     results = {}
-    cases = [("onet-style-fp32", "ref", "none", False, False), ("aonet-fp32", "aonet", "none", False, False),
-             ("aonet-bf16", "aonet", "bf16", False, False), ("aonet-bf16-cl", "aonet", "bf16", True, False)]
-    cases.append(("aonet-bf16-cl-fusedcbn", "fused", "bf16", True, False))
+    # (name, model, amp, channels-last, compile, allocator). glibc's default allocator first; then
+    # `keep_freed_memory()`, as `aonet.train` calls it, for the rest of the process (it cannot be undone).
+    cases = [("onet-style-fp32", "ref", "none", False, False, "default"),
+             ("aonet-fp32", "aonet", "none", False, False, "default"),
+             ("aonet-bf16-cl", "aonet", "bf16", True, False, "default"),
+             ("onet-style-fp32 +keep-freed", "ref", "none", False, False, "keep-freed"),
+             ("aonet-fp32 +keep-freed", "aonet", "none", False, False, "keep-freed"),
+             ("aonet-bf16 +keep-freed", "aonet", "bf16", False, False, "keep-freed"),
+             ("aonet-bf16-cl +keep-freed", "aonet", "bf16", True, False, "keep-freed")]
     if args.compile:
-        cases.append(("aonet-bf16-cl-compile", "aonet", "bf16", True, True))
-    global _ORIGINAL_CBN_FORWARD
-    from aonet.models.decoder import ConditionalNorm
-
-    _ORIGINAL_CBN_FORWARD = ConditionalNorm.forward
-    for name, kind, amp, cl, comp in cases:
+        cases.append(("aonet-bf16-cl-compile +keep-freed", "aonet", "bf16", True, True, "keep-freed"))
+    for name, kind, amp, cl, comp, allocator in cases:
         if args.only and name not in args.only.split(","):
             continue
-        ConditionalNorm.forward = fused_cbn_forward if kind == "fused" else _ORIGINAL_CBN_FORWARD
+        if allocator == "keep-freed" and not keep_freed_memory():
+            print("keep_freed_memory() is not available here (not glibc?): skipping the +keep-freed cases")
+            break
         torch.manual_seed(0)
         model = OnetStyleNetwork() if kind == "ref" else build_model("onet")
         model.train()
@@ -171,9 +151,9 @@ def bench_models(args) -> dict[str, float]:
         t0 = time.perf_counter()
         times = time_steps(fwd, amp=amp, channels_last=cl, warmup=2 if comp else 1, **shape)
         results[name] = min(times)
-        print(f"{name:24s} {results[name]:7.2f} s/step min, {statistics.median(times):7.2f} median  (runs: {', '.join(f'{t:.2f}' for t in times)}; "
-              f"total incl. warm-up {time.perf_counter() - t0:.0f} s)", flush=True)
-    ConditionalNorm.forward = _ORIGINAL_CBN_FORWARD
+        print(f"{name:34s} {results[name]:7.2f} s/step min, {statistics.median(times):7.2f} median  (runs: "
+              f"{', '.join(f'{t:.2f}' for t in times)}; total incl. warm-up {time.perf_counter() - t0:.0f} s)",
+              flush=True)
     return results
 
 
@@ -262,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     steps = out["step_s"]
     if "onet-style-fp32" in steps:
         for name, t in steps.items():
-            print(f"  {name:24s} speed-up vs onet-style-fp32: {steps['onet-style-fp32'] / t:5.2f}x")
+            print(f"  {name:34s} speed-up vs onet-style-fp32: {steps['onet-style-fp32'] / t:5.2f}x")
     if not args.skip_data:
         out["data_samples_per_s"] = bench_data(args)
         fastest = min(steps.values())

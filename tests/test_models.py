@@ -1,5 +1,7 @@
 """Model tests: parameter counts, attention vs a naive implementation, decoder invariants, presets, bad input."""
 
+import copy
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -128,6 +130,61 @@ def test_cbn_matches_formula_train_and_eval():
     rm, rv = norm.bn.running_mean, norm.bn.running_var
     expected = gamma * (x - rm) / torch.sqrt(rv + 1e-5) + beta
     torch.testing.assert_close(norm.eval()(x, c), expected, atol=1e-5, rtol=1e-5)
+
+
+def _textbook_cbn_relu(norm: ConditionalNorm, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """relu(gamma(c) * BatchNorm1d(x) + beta(c)) through the module's own BatchNorm1d, op by op."""
+    out = norm.gamma(c)[:, None] * norm.bn(x.reshape(-1, x.shape[-1])).view_as(x) + norm.beta(c)[:, None]
+    return torch.relu(out)
+
+
+def test_fused_train_cbn_relu_equals_textbook_in_float64():
+    """The training path's one-node CBN + ReLU: same output, gradients and running statistics as the op-by-op
+    form (float64, so any formula error shows above rounding)."""
+    torch.manual_seed(0)
+    fused = ConditionalNorm(8, 16).double().train()
+    nn.init.normal_(fused.gamma.weight)
+    nn.init.normal_(fused.beta.weight)
+    reference = copy.deepcopy(fused)
+    x = (torch.randn(3, 40, 16, dtype=torch.float64) * 2 + 1).requires_grad_()
+    x_ref = x.detach().clone().requires_grad_()
+    c = torch.randn(3, 8, dtype=torch.float64)
+    weight = torch.randn(3, 40, 16, dtype=torch.float64)  # a non-uniform upstream gradient
+    for _ in range(2):  # twice: running statistics accumulate
+        y, y_ref = fused(x, c, relu=True), _textbook_cbn_relu(reference, x_ref, c)
+        assert (y == 0).any() and (y > 0).any()
+        torch.testing.assert_close(y, y_ref, atol=1e-12, rtol=1e-12)
+        (y * weight).sum().backward()
+        (y_ref * weight).sum().backward()
+    torch.testing.assert_close(x.grad, x_ref.grad, atol=1e-12, rtol=1e-12)
+    for (name, a), b in zip(fused.named_parameters(), reference.parameters(), strict=True):
+        torch.testing.assert_close(a.grad, b.grad, atol=1e-12, rtol=1e-12, msg=name)
+    for a, b in zip(fused.buffers(), reference.buffers(), strict=True):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
+
+
+def test_fused_train_cbn_relu_under_bf16_autocast_is_as_accurate_as_textbook():
+    """Under bf16 autocast the fused node is no less accurate than the op-by-op form, both against float32."""
+    torch.manual_seed(0)
+    norm = ConditionalNorm(8, 64).train()
+    nn.init.normal_(norm.gamma.weight, std=0.3)
+    nn.init.normal_(norm.beta.weight, std=0.3)
+    x = (torch.randn(4, 512, 64) * 3 + 2).bfloat16()  # the same bf16 input for all three
+    c = torch.randn(4, 8)
+
+    def run(module, bf16: bool, fused: bool):
+        module = copy.deepcopy(module)
+        xi = (x if bf16 else x.float()).clone().requires_grad_()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            y = module(xi, c, relu=True) if fused else _textbook_cbn_relu(module, xi, c)
+        (y.float() * torch.linspace(-1, 1, 64)).sum().backward()
+        return [y.detach().float(), xi.grad.float(), module.gamma.weight.grad, module.beta.weight.grad]
+
+    exact = run(norm, bf16=False, fused=False)
+    fused, textbook = run(norm, bf16=True, fused=True), run(norm, bf16=True, fused=False)
+    for name, e, f, t in zip(("y", "dx", "dgamma", "dbeta"), exact, fused, textbook, strict=True):
+        err_fused, err_textbook = float((f - e).norm() / e.norm()), float((t - e).norm() / e.norm())
+        assert err_fused < 0.05 and err_fused <= 1.5 * err_textbook + 1e-3, (name, err_fused, err_textbook)
 
 
 def test_adain_normalises_per_sample():

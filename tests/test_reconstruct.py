@@ -60,6 +60,32 @@ def test_device_selection():
         select_device("toaster")
 
 
+def test_keep_freed_memory(monkeypatch):
+    import os
+    import subprocess
+    import sys
+
+    from aonet.device import fast_bf16, keep_freed_memory
+
+    assert isinstance(fast_bf16("cpu"), bool) and fast_bf16("meta") is False
+    monkeypatch.setenv("AONET_KEEP_FREED_MEMORY", "0")
+    assert keep_freed_memory() is False  # opted out: nothing changed
+    if not sys.platform.startswith("linux"):
+        return
+    # page faults of five allocations of one decoder activation (bf16, 32 x 2048 x 256 = 32 MiB) in the steady
+    # state (after ten: the heap first grows), in fresh processes with and without the setting
+    code = ("import resource, torch; from aonet.device import keep_freed_memory; keep_freed_memory(); "
+            "shape = (32, 2048, 256); step = lambda: float(torch.ones(shape, dtype=torch.bfloat16).sum()); "
+            "[step() for _ in range(10)]; f = resource.getrusage(resource.RUSAGE_SELF).ru_minflt; "
+            "[step() for _ in range(5)]; print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f)")
+    faults = {}
+    for setting in ("1", "0"):
+        env = {**os.environ, "AONET_KEEP_FREED_MEMORY": setting}
+        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+        faults[setting] = int(run.stdout)
+    assert faults["1"] < faults["0"] / 4, faults  # glibc default: ~8k faults per allocation; kept: ~none
+
+
 def test_reconstruct_accepts_all_input_kinds(rec, tmp_path):
     a = photo()
     path = tmp_path / "p.png"

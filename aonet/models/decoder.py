@@ -42,18 +42,65 @@ class ConditionalNorm(nn.Module):
         nn.init.zeros_(self.beta.weight)
         nn.init.zeros_(self.beta.bias)
 
-    def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        """x (B, T, F), c (B, c_dim) -> (B, T, F)."""
-        gamma = self.gamma(c)[:, None]  # (B, 1, F)
-        beta = self.beta(c)[:, None]
+    def forward(self, x: torch.Tensor, c: torch.Tensor, *, relu: bool = False) -> torch.Tensor:
+        """x (B, T, F), c (B, c_dim) -> (B, T, F); with `relu`, relu(norm(x, c)) (every use in the decoder)."""
+        gamma = self.gamma(c)  # (B, F)
+        beta = self.beta(c)
+        if relu and self.training and type(self.bn) is nn.BatchNorm1d and self.bn.track_running_stats:
+            return self._train_cbn_relu(x, gamma, beta)
+        gamma, beta = gamma[:, None], beta[:, None]  # (B, 1, F)
         if self.bn is None:  # AdaIN: biased variance over the points of each sample
             var, mean = torch.var_mean(x, dim=1, keepdim=True, correction=0)
-            return gamma * (x - mean) * torch.rsqrt(var + self.eps) + beta
-        if self.training or not self.bn.track_running_stats:
-            return gamma * self.bn(x.reshape(-1, x.shape[-1])).view_as(x) + beta
-        scale = gamma * torch.rsqrt(self.bn.running_var + self.eps)  # eval: fold BN + affine into scale/shift
-        shift = beta - self.bn.running_mean * scale
-        return torch.addcmul(shift, x, scale)
+            out = gamma * (x - mean) * torch.rsqrt(var + self.eps) + beta
+        elif self.training or not self.bn.track_running_stats:  # also SyncBatchNorm / GlobalBatchNorm under DDP
+            out = gamma * self.bn(x.reshape(-1, x.shape[-1])).view_as(x) + beta
+        else:
+            scale = gamma * torch.rsqrt(self.bn.running_var + self.eps)  # eval: fold BN + affine into scale/shift
+            shift = beta - self.bn.running_mean * scale
+            out = torch.addcmul(shift, x, scale)
+        return torch.relu(out) if relu else out
+
+    def _train_cbn_relu(self, x: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+        """Training-mode CBN + ReLU as one autograd node (`_CBNReLU`); updates the BN running statistics."""
+        bn = self.bn
+        bn.num_batches_tracked.add_(1)
+        momentum = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+        return _CBNReLU.apply(x, gamma, beta, bn.running_mean, bn.running_var, momentum, self.eps)
+
+
+class _CBNReLU(torch.autograd.Function):
+    """y = relu(gamma_b * (x - mean) / sqrt(var + eps) + beta_b), statistics over all B*T points of x (B, T, F).
+
+    The same function and gradients as BatchNorm1d(affine=False) -> per-sample affine -> ReLU, with fewer passes
+    over the (B, T, F) activations, where the decoder's training time goes on the CPU: ATen's batch-norm kernels
+    (float32 statistics for bf16 activations; they also update the running statistics in place), one
+    multiply-add and an in-place ReLU forward; backward, the ReLU mask, the two per-sample sums (d beta_b,
+    d gamma_b) and batch-norm's own backward applied to gamma_b * g. Activations keep x's dtype.
+    """
+
+    @staticmethod
+    def forward(ctx, x, gamma, beta, running_mean, running_var, momentum: float, eps: float):
+        f = x.shape[-1]
+        xhat, mean, invstd = torch.native_batch_norm(
+            x.reshape(-1, f), None, None, running_mean, running_var, True, momentum, eps)
+        xhat = xhat.view_as(x)
+        scale, shift = gamma.to(x.dtype)[:, None], beta.to(x.dtype)[:, None]  # (B, 1, F)
+        y = torch.addcmul(shift, xhat, scale).relu_()
+        ctx.save_for_backward(x, xhat, y, scale, mean, invstd)
+        ctx.eps, ctx.dtypes = eps, (gamma.dtype, beta.dtype)
+        return y
+
+    @staticmethod
+    def backward(ctx, dy):
+        x, xhat, y, scale, mean, invstd = ctx.saved_tensors
+        f = x.shape[-1]
+        g = torch.ops.aten.threshold_backward(dy, y, 0)  # gradient at the ReLU's input
+        dbeta = g.sum(dim=1)  # (B, F)
+        dgamma = (g * xhat).sum(dim=1)
+        dx = torch.ops.aten.native_batch_norm_backward(
+            (g * scale).reshape(-1, f), x.reshape(-1, f), None, None, None, mean, invstd, True, ctx.eps,
+            [True, False, False])[0]
+        return dx.view_as(x), dgamma.to(ctx.dtypes[0]), dbeta.to(ctx.dtypes[1]), None, None, None, None
 
 
 class ConditionalResnetBlock(nn.Module):
@@ -73,8 +120,8 @@ class ConditionalResnetBlock(nn.Module):
         nn.init.zeros_(self.fc_1.bias)
 
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-        h = self.fc_0(torch.relu(self.norm_0(x, c)))
-        return x + self.fc_1(torch.relu(self.norm_1(h, c)))
+        h = self.fc_0(self.norm_0(x, c, relu=True))
+        return x + self.fc_1(self.norm_1(h, c, relu=True))
 
 
 class OccupancyDecoder(nn.Module):
@@ -108,7 +155,7 @@ class OccupancyDecoder(nn.Module):
         net = self.fc_p(points)  # (B, T, hidden)
         for block in self.blocks:
             net = block(net, c)
-        return self.fc_out(torch.relu(self.norm(net, c))).squeeze(-1)
+        return self.fc_out(self.norm(net, c, relu=True)).squeeze(-1)
 
     def fold(self, c: torch.Tensor, dtype: torch.dtype = torch.float32) -> FoldedDecoder:
         """Specialise this eval-mode CBN decoder to one code c (c_dim,) or (1, c_dim): a module mapping points
