@@ -5,7 +5,8 @@ import point_cloud_utils as pcu
 import pytest
 import trimesh
 
-from aonet.data.build import normalize_mesh, occupancy, sample_surface
+from aonet.data.build import normalize_mesh, occupancy
+from aonet.metrics import sample_surface
 
 HALF = 0.55  # ONet's box [-0.55, 0.55]^3
 
@@ -87,9 +88,9 @@ def test_inward_oriented_mesh_is_still_inside():
     ids=["box", "sphere", "cylinder"],
 )
 def test_surface_samples_on_surface_with_unit_normals(mesh):
-    points, normals = sample_surface(mesh, 20_000, np.random.default_rng(0))
+    points, normals = sample_surface(mesh, 20_000, seed=0)
     assert points.shape == normals.shape == (20_000, 3)
-    dist, face, _ = pcu.closest_points_on_mesh(points, np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    dist, face, _ = pcu.closest_points_on_mesh(points.astype(np.float64), np.asarray(mesh.vertices), np.asarray(mesh.faces))
     assert np.abs(dist).max() < 1e-4
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
     # each normal is the normal of the face the point lies on (up to coplanar neighbours)
@@ -99,7 +100,7 @@ def test_surface_samples_on_surface_with_unit_normals(mesh):
 
 def test_surface_samples_are_area_weighted():
     box = trimesh.creation.box(extents=(1.0, 0.5, 0.25))  # faces of area 0.5, 0.25, 0.125 (x2 each)
-    _, normals = sample_surface(box, 70_000, np.random.default_rng(1))
+    _, normals = sample_surface(box, 70_000, seed=1)
     areas = {0: 0.5 * 0.25, 1: 1.0 * 0.25, 2: 1.0 * 0.5}  # axis of the normal -> area of that face
     total = 2 * sum(areas.values())
     for axis, area in areas.items():

@@ -22,6 +22,8 @@ def build_parser() -> argparse.ArgumentParser:
         module = importlib.import_module(f"{__name__}.{info.name}")
         if hasattr(module, "register"):
             module.register(subparsers)
+    for command in subparsers.choices.values():  # options every command takes
+        command.add_argument("--threads", type=int, help="torch CPU threads per process (default: torch's choice)")
     return parser
 
 
@@ -35,6 +37,10 @@ def main(argv: list[str] | None = None) -> int:
     from aonet.log import setup_logging
 
     setup_logging()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
 
     try:
         return int(args.func(args) or 0)

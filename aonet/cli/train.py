@@ -23,7 +23,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides, e.g. train.lr=1e-3 train.amp=bf16 data.workers=2")
     p.add_argument("--device", help="auto (cuda > mps > cpu), cpu, cuda, cuda:1, mps (sets train.device)")
-    p.add_argument("--threads", type=int, help="torch CPU threads per process (default: torch's choice)")
     p.add_argument("--channels-last", action="store_true", help="channels-last encoder (faster with bf16 on CPU)")
     p.add_argument("--no-sync-bn", action="store_true", help="under DDP, keep per-process BatchNorm statistics")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -35,14 +34,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_train(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    import torch
-
     from aonet.checkpoint import read_config
     from aonet.config import apply_overrides, get_config
     from aonet.training import LATEST, train
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     latest = Path(args.out) / LATEST
     if args.resume and args.preset is None and latest.is_file():
         cfg = read_config(latest)
@@ -79,19 +74,14 @@ def register_experiment(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resolution0", type=int, default=32, help="mesh extraction base resolution")
     p.add_argument("--upsampling-steps", type=int, default=2, help="MISE upsampling steps")
     p.add_argument("--router", help="trained router run to put in the ensemble manifest")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_experiment_cmd)
 
 
 def run_experiment_cmd(args: argparse.Namespace) -> int:
-    import torch
-
     from aonet.experiment import run_experiment
     from aonet.extract import ExtractOptions
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     split = lambda s: [x.strip() for x in (s or "").split(",") if x.strip()]  # noqa: E731
     result = run_experiment(
         args.data, args.out, categories=split(args.categories) or None, variants=split(args.variants),
@@ -113,7 +103,6 @@ def register_quickstart(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="quickstart", help="output folder (default: ./quickstart)")
     p.add_argument("--fast", action="store_true", help="a seconds-long smoke run (meaningless numbers)")
     p.add_argument("--train-seconds", type=float, help="time limit per model (default 240)")
-    p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_quickstart_cmd)
 
@@ -121,12 +110,8 @@ def register_quickstart(subparsers: argparse._SubParsersAction) -> None:
 def run_quickstart_cmd(args: argparse.Namespace) -> int:
     import dataclasses
 
-    import torch
-
     from aonet.quickstart import FAST, QuickstartSettings, run_quickstart
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
     settings = FAST if args.fast else QuickstartSettings()
     if args.train_seconds is not None:
         settings = dataclasses.replace(settings, train_seconds=args.train_seconds)

@@ -25,7 +25,7 @@ _EXPORTS = {
     "normalized_world_mat": "aonet.data.render",
     "input_frame_world_mat": "aonet.data.render",
     "occupancy": "aonet.data.build",
-    "sample_surface": "aonet.data.build",
+    "sample_surface": "aonet.metrics",
     "split_models": "aonet.data.build",
     "write_shape": "aonet.data.build",
     "Renderer": "aonet.data.render",

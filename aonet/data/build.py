@@ -30,6 +30,7 @@ from aonet.data.categories import NAMES, SYNSETS, resolve_category
 from aonet.data.render import IMAGE_DIR, Renderer, choy_cameras, input_frame_world_mat
 from aonet.errors import AonetError
 from aonet.fileio import atomic_write_text
+from aonet.metrics import sample_surface
 
 #: file extensions read as meshes (through trimesh)
 MESH_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
@@ -181,17 +182,6 @@ def occupancy(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
     return np.abs(np.asarray(winding)) > 0.5
 
 
-def sample_surface(mesh: trimesh.Trimesh, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Area-weighted uniform surface samples with the unit normals of the faces they lie on.
-
-    Returns:
-        points (n, 3) float64, normals (n, 3) float64 unit length.
-    """
-    points, face_index = trimesh.sample.sample_surface(mesh, n, seed=rng)
-    normals = np.asarray(mesh.face_normals)[face_index]
-    return np.asarray(points), normals
-
-
 # --------------------------------------------------------------------------------------------------- one shape
 def _shape_rngs(settings: BuildSettings, category: str, model: str) -> list[np.random.Generator]:
     """Independent streams (points, surface, cameras) from (seed, category/model)."""
@@ -222,7 +212,7 @@ def write_shape(
     transform = {"loc": loc.astype(np.float32), "scale": np.float32(scale)}  # stored, float32
     np.savez(out_dir / "points.npz", points=points, occupancies=np.packbits(occ), **transform)
 
-    surface, normals = sample_surface(mesh, settings.n_surface, rng_surface)
+    surface, normals = sample_surface(mesh, settings.n_surface, seed=rng_surface)
     np.savez(
         out_dir / "pointcloud.npz",
         points=surface.astype(np.float16),
@@ -612,7 +602,6 @@ __all__ = [
     "normalize_mesh",
     "occupancy",
     "parse_shard",
-    "sample_surface",
     "split_models",
     "write_shape",
 ]
