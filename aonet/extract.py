@@ -63,11 +63,13 @@ class ModelField:
         bf16: run the decoder's 256x256 matrix products in bfloat16 (AMX CPUs, GPUs: ~3x faster decoding).
         check_bf16: with `bf16`, recompute in fp32 every point whose bf16 logit lies within a margin of the
             surface level (`level`, which `extract_mesh` sets): the margin is `margin_factor` (2) times the
-            largest bf16 error measured on the first 4096 points of the first call. Wherever the bf16 error stays under that margin, every
-            inside/outside decision (so MISE's refinement and the mesh topology) is the fp32 one and vertices
-            move by a fraction of a cell at most. Costs little for trained (steep) fields; on nearly flat fields
-            (random weights) most points would be recomputed, so once more than half of the points so far needed
-            them the field switches to plain fp32 for good (`bf16` becomes False).
+            largest bf16 error on 4096 points spread over the first call (MISE's coarse lattice). Wherever the
+            bf16 error stays under that margin, every inside/outside decision (so MISE's refinement and the mesh
+            topology) is the fp32 one and vertices move by a fraction of a cell at most. Costs little for trained
+            (steep) fields; on nearly flat fields (random weights) most points would be recomputed, so once more
+            than half of the points so far needed it the field switches to plain fp32 for good (`bf16` becomes
+            False).
+        margin_factor: see `check_bf16`.
 
     Attributes:
         level: logit of the surface (None: no check). points_rechecked: points recomputed in fp32 so far.
@@ -119,8 +121,8 @@ class ModelField:
         if not bf16 or not self.check_bf16 or self.level is None or len(points) == 0:
             return logits
         if self.margin is None:
-            probe = min(len(points), 4096)
-            error = (self._decode(points[:probe], bf16=False) - logits[:probe]).abs().max()
+            probe = torch.arange(0, len(points), max(1, len(points) // 4096), device=points.device)[:4096]
+            error = (self._decode(points[probe], bf16=False) - logits[probe]).abs().max()
             self.margin = max(self.margin_factor * float(error), 1e-4)
         near = ((logits - self.level).abs() < self.margin).nonzero().squeeze(1)
         self.points_checked += len(points)
@@ -207,9 +209,9 @@ def _fill_from_lower_corners(values: np.ndarray, exists: np.ndarray, depth: int)
         if not missing.any():
             continue
         coarse = sub_values[::2, ::2, ::2]  # (r+1)^3: the level-l lattice, complete by now
-        m = sub_values.shape[0]
-        lower = coarse.repeat(2, 0)[:m].repeat(2, 1)[:, :m].repeat(2, 2)[:, :, :m]
-        sub_values[missing] = lower[missing]
+        m, c = sub_values.shape[0], coarse.shape[0]
+        lower = np.broadcast_to(coarse[:, None, :, None, :, None], (c, 2, c, 2, c, 2)).reshape(2 * c, 2 * c, 2 * c)
+        np.copyto(sub_values, lower[:m, :m, :m], where=missing)
 
 
 def mise(
