@@ -158,13 +158,12 @@ class OccupancyDecoder(nn.Module):
         return self.fc_out(self.norm(net, c, relu=True)).squeeze(-1)
 
     def fold(self, c: torch.Tensor, dtype: torch.dtype = torch.float32) -> FoldedDecoder:
-        """Specialise this eval-mode CBN decoder to one code c (c_dim,) or (1, c_dim): a module mapping points
+        """Specialise this eval-mode CBN decoder to one code c (c_dim,) or (1, c_dim): a callable mapping points
         (N, 3) -> logits (N,), for fast mesh extraction. See FoldedDecoder."""
-        with torch.no_grad():
-            return FoldedDecoder(self, c, dtype=dtype).to(c.device)
+        return FoldedDecoder(self, c, dtype=dtype)
 
 
-class FoldedDecoder(nn.Module):
+class FoldedDecoder:
     """The eval-mode CBN decoder specialised to one code c: inference only, same logits up to rounding.
 
     Every CBN becomes a per-channel scale/shift computed once from c; the CBN after each block's fc_0 is folded
@@ -176,46 +175,49 @@ class FoldedDecoder(nn.Module):
     tensor cores on GPUs) while the point coordinates, the residual stream, the scale/shifts and the output layer
     stay float32: rounding the coordinates or the stream to bf16 (8-bit mantissa; 0.002 in coordinates is a
     quarter of a 128^3 cell) doubled the logit error for ~10% of the time.
-    Built by `OccupancyDecoder.fold(c)`; call it with points (N, 3) -> logits (N,).
+    Built by `OccupancyDecoder.fold(c)` on the decoder's device; call it with points (N, 3) -> logits (N,).
     """
 
     def __init__(self, decoder: OccupancyDecoder, c: torch.Tensor, dtype: torch.dtype = torch.float32):
-        super().__init__()
         if decoder.training:
             raise ValueError("fold() needs the decoder in eval mode (BatchNorm running statistics)")
         if decoder.norm.bn is None:
             raise ValueError("fold() needs CBN: AdaIN's statistics depend on the queried points")
-        c = c.reshape(1, -1).float()
+        with torch.no_grad():
+            self._build(decoder, c.reshape(1, -1).float(), dtype)
 
+    def _build(self, decoder: OccupancyDecoder, c: torch.Tensor, dtype: torch.dtype) -> None:
         def affine(norm: ConditionalNorm) -> tuple[torch.Tensor, torch.Tensor]:
             scale = norm.gamma(c)[0] * torch.rsqrt(norm.bn.running_var + norm.eps)
             return scale, norm.beta(c)[0] - norm.bn.running_mean * scale
 
-        def buffer(t: torch.Tensor, dtype: torch.dtype = torch.float32) -> nn.Parameter:
-            return nn.Parameter(t.detach().to(dtype).contiguous(), requires_grad=False)
+        def tensor(t: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+            return t.detach().to(dtype).contiguous()
 
         self.dtype = dtype
-        self.w_p = buffer(decoder.fc_p.weight.t())  # (3, hidden); its bias travels in `offset`
+        self.w_p = tensor(decoder.fc_p.weight.t())  # (3, hidden); its bias travels in `offset`
         offset = decoder.fc_p.bias  # what the residual stream is missing: sum of the biases added to it
-        self.s0, self.t0, self.w0, self.b0, self.w1 = (nn.ParameterList() for _ in range(5))
+        blocks = []  # per block: (s0, t0, w0, b0, w1), plain tensors (no module lookups per call)
         for block in decoder.blocks:
             s0, t0 = affine(block.norm_0)
             s1, t1 = affine(block.norm_1)
-            self.s0.append(buffer(s0))
-            self.t0.append(buffer(t0 + s0 * offset))
-            self.w0.append(buffer((block.fc_0.weight * s1[:, None]).t(), dtype))  # (in, out) for x @ w
-            self.b0.append(buffer(block.fc_0.bias * s1 + t1, dtype))
-            self.w1.append(buffer(block.fc_1.weight.t(), dtype))
+            blocks.append((
+                tensor(s0), tensor(t0 + s0 * offset),
+                tensor((block.fc_0.weight * s1[:, None]).t(), dtype),  # (in, out) for x @ w
+                tensor(block.fc_0.bias * s1 + t1, dtype),
+                tensor(block.fc_1.weight.t(), dtype),
+            ))  # fmt: skip
             offset = offset + block.fc_1.bias
+        self.blocks = tuple(blocks)
         s, t = affine(decoder.norm)
-        self.s, self.t = buffer(s), buffer(t + s * offset)
-        self.w_out, self.b_out = buffer(decoder.fc_out.weight.t()), buffer(decoder.fc_out.bias)
+        self.s, self.t = tensor(s), tensor(t + s * offset)
+        self.w_out, self.b_out = tensor(decoder.fc_out.weight.t()), tensor(decoder.fc_out.bias)
 
     @torch.no_grad()
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
+    def __call__(self, points: torch.Tensor) -> torch.Tensor:
         """points (N, 3) -> logits (N,) float32."""
         net = points.float() @ self.w_p  # (N, hidden) float32 residual stream, without its biases
-        for s0, t0, w0, b0, w1 in zip(self.s0, self.t0, self.w0, self.b0, self.w1, strict=True):
+        for s0, t0, w0, b0, w1 in self.blocks:
             h = torch.addcmul(t0, net, s0).relu_().to(self.dtype)
             h = torch.addmm(b0, h, w0).relu_()
             if self.dtype == torch.float32:
