@@ -144,7 +144,7 @@ def run_experiment(
         all_class: also train one model per variant on all categories (the "specialisation" ablation).
         preset: training preset (onet, paper, tiny, ...). overrides: `section.field=value` strings.
         max_steps: override train.max_steps of every run.
-        generate_options: `aonet.extract.ExtractOptions` (default: ONet's).
+        generate_options: `aonet.extract.ExtractOptions` (default: ONet's, fp32).
         limit: test shapes per category (None = all).
         router: a trained router run folder to put in the manifest (needed by the reconstructor for >1 class).
 

@@ -102,7 +102,7 @@ def generate(
         data_root: dataset in ONet's layout; split: which `<split>.lst`.
         out_dir: output folder (created).
         categories: names or synsets to restrict to (default: all of the dataset).
-        options: extraction settings.
+        options: extraction settings (default: ONet's, in fp32, so that scores do not depend on the hardware).
         device: torch device (default: cuda > mps > cpu).
         limit: only the first `limit` shapes of each category (for quick looks).
         overwrite: regenerate meshes that already exist.
@@ -119,7 +119,7 @@ def generate(
     from aonet.data import ShapeNetDataset
     from aonet.device import select_device, synchronize
 
-    options = options or ExtractOptions()
+    options = options or ExtractOptions(bf16=False)
     cfg = read_config(run_dir)
     device = select_device(device)
     model = load_model(run_dir, device=device)

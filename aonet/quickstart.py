@@ -96,8 +96,8 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
             train(cfg, run, resume=True, progress=progress)
         stage(f"reconstructing the test images with '{variant}'")
         gen = out / "gen" / variant
-        generate(run, data, "test", gen, options=ExtractOptions(resolution0=s.resolution0,
-                 upsampling_steps=s.upsampling_steps), progress=progress)
+        options = ExtractOptions(resolution0=s.resolution0, upsampling_steps=s.upsampling_steps, bf16=False)
+        generate(run, data, "test", gen, options=options, progress=progress)
         summary = evaluate(gen, data, "test", out / "eval" / variant, n_samples=s.eval_samples, progress=progress)
         label = "no attention" if variant == "none" else f"attention ({variant})"
         gens[label] = gen

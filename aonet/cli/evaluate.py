@@ -19,9 +19,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--threshold", type=float, help="occupancy probability of the surface (default: the run's, 0.2)")
     p.add_argument("--simplify", type=int, help="decimate meshes to about this many faces (off for reported numbers)")
     p.add_argument("--refine-steps", type=int, default=0, help="ONet-style gradient refinement steps (default off)")
-    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
-                   help="bfloat16 decoder matmuls, near-surface points re-checked in fp32 (default: on where bf16 is "
-                        "fast: AMX CPUs, CUDA GPUs; --no-bf16: plain fp32)")
+    p.add_argument("--bf16", action="store_true",
+                   help="bfloat16 decoder matmuls with near-surface points re-checked in fp32: ~2x faster on AMX CPUs "
+                        "and GPUs, meshes within IoU 0.997 of fp32 (default fp32, so that scores do not depend on "
+                        "the hardware)")
     p.add_argument("--chunk", type=int, help="points per decoder call (default: 4096 on CPU, 65536 on GPU)")
     p.add_argument("--limit", type=int, help="only the first N shapes of each category")
     p.add_argument("--overwrite", action="store_true", help="regenerate meshes that already exist")

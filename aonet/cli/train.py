@@ -87,7 +87,8 @@ def run_experiment_cmd(args: argparse.Namespace) -> int:
         args.data, args.out, categories=split(args.categories) or None, variants=split(args.variants),
         extra_variants=split(args.extra_variants), all_class=args.all_class, preset=args.preset,
         overrides=args.set, max_steps=args.max_steps, limit=args.limit, router=args.router,
-        generate_options=ExtractOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps),
+        generate_options=ExtractOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps,
+                                        bf16=False),  # scores in fp32: independent of the hardware
         progress=not args.no_progress,
     )
     print(f"selected variants: {result['selected']}")
