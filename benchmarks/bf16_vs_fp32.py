@@ -2,8 +2,9 @@
 
 Builds a small synthetic set (3 categories x 8 shapes, 137 px), trains the full-size `onet` model for --steps
 steps (bf16 autocast, channels-last; ~2.5 min for 150 steps on 2 cores), then extracts each test shape's mesh
-(MISE 32 -> 128) with the fp32 folded decoder, with bf16 + the fp32 re-check near the surface (what `--bf16`
-runs), and with unchecked bf16, and reports seconds per mesh (extract_mesh only; encoding adds ~0.03 s) and the
+(MISE 32 -> 128) with the fp32 folded decoder, with bf16 + the fp32 re-check near the surface (the bf16 path:
+`aonet reconstruct`'s default on AMX CPUs, `aonet generate --bf16`) at margins 2x (shipped) and 4x, and with
+unchecked bf16, and reports seconds per mesh (extract_mesh only; encoding adds ~0.03 s) and the
 IoU of each mesh against the fp32 mesh on 100k uniform points.
 
     .venv/bin/python benchmarks/bf16_vs_fp32.py [--out /tmp/aonet_bf16] [--steps 150] [--shapes 4]
@@ -51,7 +52,7 @@ def main() -> None:
     model = aonet.load_model(run)
     ds = ShapeNetDataset(data, "test", img_size=cfg.data.img_size)
     points = np.random.default_rng(0).uniform(-0.55, 0.55, (100_000, 3))
-    variants = {"fp32 (--no-bf16)": {}, "bf16 checked (default on AMX)": {"bf16": True},
+    variants = {"fp32": {}, "bf16 checked (the bf16 path)": {"bf16": True},
                 "bf16 checked, margin x4": {"bf16": True, "margin_factor": 4.0},
                 "bf16 unchecked": {"bf16": True, "check_bf16": False}}
     print("| shape | path | s per mesh | points | re-checked in fp32 | IoU vs fp32 mesh |")
