@@ -2,20 +2,20 @@
 
 What it does (every stage resumes if --out is reused):
   1. builds the procedural set of all 13 Choy categories (`aonet.data.build_synthetic`): --shapes per category
-     (default 30: 21 train / 3 val / 6 test), 8 views at 64 px, 30k occupancy and 30k surface points;
+     (default 100: 70 train / 10 val / 20 test; with 30 the models overfit: val loss rose after 1,000 steps),
+     8 views at 64 px, 30k occupancy and 30k surface points;
   2. trains ONE all-class model per variant (none, attn12, attn34) — 13 x 3 per-category models do not fit
      2 hours on a CPU — at a reduced size (c_dim 128, hidden 128, 4 decoder blocks, ResNet width 16 with one
      block per layer, 64 px input, batch 32 x 1024 points, Adam 1e-3, bf16 autocast + channels-last), each
-     capped at --train-minutes (default 30) or --steps, selecting the best val IoU;
+     capped at --train-minutes (default 25) or --steps, selecting the best val IoU;
   3. reconstructs every test shape (MISE 32^3 + 1 upsampling step) and scores it (`aonet.evaluate`);
   4. writes per-variant tables (IoU / Chamfer-L1 / NC / F@1% with 95% bootstrap intervals per category) and a
      comparison table to --out/quality.md and quality.json.
-Budget on the shared 2-core box (estimates, not measured end to end): build ~5 min, training 3 x 30 min, generation
-+ evaluation ~3 x 5 min: about 1 h 50 min. Target (issue 5): the no-attention model reaches mean IoU >= 0.5 on the
+Budget on the 2-core box: build ~3 min, training 3 x 25 min, generation + evaluation ~3 x 3 min: about 1 h 30 min. Target (issue 5): the no-attention model reaches mean IoU >= 0.5 on the
 synthetic test split; whatever attention does is reported as measured.
 
 Usage:
-    python benchmarks/quality_cpu.py --out /tmp/aonet_quality [--shapes 30] [--train-minutes 30] [--threads 2]
+    python benchmarks/quality_cpu.py --out /tmp/aonet_quality [--shapes 100] [--train-minutes 25] [--threads 2]
 """
 
 from __future__ import annotations
@@ -39,9 +39,9 @@ OVERRIDES = [
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="/tmp/aonet_quality")
-    p.add_argument("--shapes", type=int, default=30, help="shapes per category")
+    p.add_argument("--shapes", type=int, default=100, help="shapes per category")
     p.add_argument("--variants", default="none,attn12,attn34")
-    p.add_argument("--train-minutes", type=float, default=30.0, help="training time limit per variant")
+    p.add_argument("--train-minutes", type=float, default=25.0, help="training time limit per variant")
     p.add_argument("--steps", type=int, default=20_000, help="training step limit per variant")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--workers", type=int, default=2, help="processes for building the data")

@@ -218,7 +218,7 @@ class FoldedDecoder:
         """points (N, 3) -> logits (N,) float32."""
         net = points.float() @ self.w_p  # (N, hidden) float32 residual stream, without its biases
         for s0, t0, w0, b0, w1 in self.blocks:
-            h = torch.addcmul(t0, net, s0).relu_().to(self.dtype)
+            h = torch.addcmul(t0, net, s0).to(self.dtype).relu_()  # same as relu first; fewer bytes in bf16
             h = torch.addmm(b0, h, w0).relu_()
             if self.dtype == torch.float32:
                 net = torch.addmm(net, h, w1)  # residual add fused into the matmul
