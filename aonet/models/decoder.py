@@ -178,15 +178,14 @@ class FoldedDecoder:
     Built by `OccupancyDecoder.fold(c)` on the decoder's device; call it with points (N, 3) -> logits (N,).
     """
 
+    @torch.no_grad()
     def __init__(self, decoder: OccupancyDecoder, c: torch.Tensor, dtype: torch.dtype = torch.float32):
         if decoder.training:
             raise ValueError("fold() needs the decoder in eval mode (BatchNorm running statistics)")
         if decoder.norm.bn is None:
             raise ValueError("fold() needs CBN: AdaIN's statistics depend on the queried points")
-        with torch.no_grad():
-            self._build(decoder, c.reshape(1, -1).float(), dtype)
+        c = c.reshape(1, -1).float()
 
-    def _build(self, decoder: OccupancyDecoder, c: torch.Tensor, dtype: torch.dtype) -> None:
         def affine(norm: ConditionalNorm) -> tuple[torch.Tensor, torch.Tensor]:
             scale = norm.gamma(c)[0] * torch.rsqrt(norm.bn.running_var + norm.eps)
             return scale, norm.beta(c)[0] - norm.bn.running_mean * scale
