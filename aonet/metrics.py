@@ -17,6 +17,7 @@ F = 0, and is flagged `empty` so it can be counted (ONet silently dropped such m
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -122,8 +123,9 @@ def inside_mesh(
         return np.zeros(len(points), dtype=bool)
     labels = None
     if fast and len(points) > 8 * grid**2 and _is_closed_cycle(faces):
-        origin = points.min(axis=0).astype(np.float64)
-        cell = float((points.max(axis=0) - origin).max()) / grid * (1 + 1e-6) + 1e-12
+        columns = np.ascontiguousarray(points.T)  # (3, N): per-axis reductions ~10x faster than axis=0
+        origin = columns.min(axis=1).astype(np.float64)
+        cell = float((columns.max(axis=1) - origin).max()) / grid * (1 + 1e-6) + 1e-12
         labels = _surface_free_labels(vertices, faces, origin, cell, grid, max_marks=8 * grid**3)
     if labels is None:
         return winding_number(vertices, faces, points) > 0.5
@@ -155,12 +157,18 @@ def iou(occupancy_pred: np.ndarray, occupancy_gt: np.ndarray) -> float:
 
 # ---------------------------------------------------------------------------------------------- point clouds
 def sample_surface(
-    mesh: trimesh.Trimesh, count: int, *, seed: int | np.random.Generator = 0
+    mesh: trimesh.Trimesh, count: int, *, seed: int | np.random.Generator = 0, shuffle: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
     """Area-weighted uniform samples on a mesh with the normals of the faces they lie on.
 
+    The number of samples per face is drawn from the multinomial over face areas (the counts of `count` iid
+    area-weighted draws), then each sample gets a uniform position in its triangle.
+
     Args:
         mesh: triangle mesh (any frame); count: number of samples; seed: int or numpy Generator.
+        shuffle: return the samples in random order; False leaves them grouped by face in the order of
+            `mesh.faces` (same distribution; spatially coherent for marching-cubes meshes, which speeds up
+            nearest-neighbour queries).
 
     Returns:
         points (count, 3) float32, normals (count, 3) float32 unit length (right-hand rule of the face order).
@@ -171,37 +179,49 @@ def sample_surface(
     edge2 = corners[:, 2] - corners[:, 0]
     cross = np.cross(edge1, edge2)
     double_area = np.linalg.norm(cross, axis=1)
-    cumulative = np.cumsum(double_area)
-    if len(cumulative) == 0 or cumulative[-1] <= 0:
+    total = float(double_area.sum())
+    if len(double_area) == 0 or not total > 0:
         raise ValueError("cannot sample a mesh with no surface area")
-    face = np.searchsorted(cumulative, rng.random(count) * cumulative[-1], side="right")
-    face = face.clip(0, len(cumulative) - 1)
-    u, v = rng.random((2, count))
+    per_face = rng.multinomial(count, double_area / total)
+    face = np.repeat(np.arange(len(double_area)), per_face)
+    u, v = rng.random((2, count), dtype=np.float32)
     fold = u + v > 1.0  # reflect into the triangle
     u[fold], v[fold] = 1.0 - u[fold], 1.0 - v[fold]
-    points = corners[face, 0] + u[:, None] * edge1[face] + v[:, None] * edge2[face]
-    normals = cross[face] / double_area[face, None]
-    return points.astype(np.float32), normals.astype(np.float32)
+    base, e1, e2 = (x.astype(np.float32)[face] for x in (corners[:, 0], edge1, edge2))
+    points = base + u[:, None] * e1 + v[:, None] * e2
+    normals = (cross / np.maximum(double_area, 1e-300)[:, None]).astype(np.float32)[face]
+    if shuffle:
+        order = rng.permutation(count)
+        points, normals = points[order], normals[order]
+    return points, normals
 
 
-def _spatial_order(points: np.ndarray, cells: int = 16) -> np.ndarray:
-    """Permutation that groups points by the cell of a cells^3 grid over their bounding box (O(N) radix sort)."""
-    low = points.min(axis=0)
-    scale = (cells - 1e-3) / max(float(np.ptp(points, axis=0).max()), 1e-12)
-    cell = ((points - low) * scale).astype(np.int16)
-    key = (cell[:, 0] * cells + cell[:, 1]) * cells + cell[:, 2]
-    return np.argsort(key, kind="stable")
+def _spatial_order(points: np.ndarray, bits: int = 8) -> np.ndarray:
+    """Permutation that sorts (N, 3) points along a Morton (Z-order) curve over their bounding box, so that
+    consecutive points are close: nearest-neighbour queries in that order share tree paths in cache."""
+    columns = np.ascontiguousarray(points.T)  # (3, N): fast per-axis reductions
+    low = columns.min(axis=1, keepdims=True)
+    scale = ((1 << bits) - 1e-3) / max(float((columns.max(axis=1, keepdims=True) - low).max()), 1e-12)
+    key = np.zeros(points.shape[0], dtype=np.uint32)
+    for axis in range(3):
+        cell = ((columns[axis] - low[axis]) * scale).astype(np.uint32)
+        for bit in range(bits):  # interleave: bit b of axis a -> bit 3b + (2 - a)
+            key |= ((cell >> bit) & 1) << (3 * bit + 2 - axis)
+    return np.argsort(key)
+
+
+def _kdtree(points: np.ndarray) -> Any:
+    from pykdtree.kdtree import KDTree
+
+    return KDTree(np.ascontiguousarray(points, dtype=np.float32), leafsize=32)
 
 
 def nearest_neighbours(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each source point (N, 3), the Euclidean distance (N,) float to and index (N,) of its nearest target
-    point (M, 3) (exact, pykdtree). Queries run in spatially grouped order (about 1.5x faster on 100k)."""
-    from pykdtree.kdtree import KDTree
-
+    point (M, 3) (exact, pykdtree). Queries run in Morton order (about 1.5x faster than random order on 100k)."""
     source = np.ascontiguousarray(source, dtype=np.float32)
-    target = np.ascontiguousarray(target, dtype=np.float32)
     order = _spatial_order(source) if len(source) > 1 else np.arange(len(source))
-    distance, index = KDTree(target, leafsize=32).query(source[order], k=1)
+    distance, index = _kdtree(target).query(source[order], k=1)
     out_distance = np.empty(len(source), dtype=np.float64)
     out_index = np.empty(len(source), dtype=np.int64)
     out_distance[order] = distance
@@ -248,15 +268,25 @@ def eval_pointcloud(
     """
     if len(points_pred) == 0:
         return {k: v for k, v in EMPTY_VALUES.items() if k != "iou"}
-    accuracy_d, accuracy_i = nearest_neighbours(points_pred, points_gt)
-    completeness_d, completeness_i = nearest_neighbours(points_gt, points_pred)
-    accuracy = float(accuracy_d.mean())
-    completeness = float(completeness_d.mean())
+    # Both clouds in Morton order (with their normals): each serves as the other's queries, in cache-friendly
+    # order, and every metric below is a mean, so nothing needs to be put back in the input order.
+    clouds = []
+    for points, normals in ((points_pred, normals_pred), (points_gt, normals_gt)):
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        order = _spatial_order(points) if len(points) > 1 else np.arange(len(points))
+        clouds.append((points[order], None if normals is None else _unit(normals)[order]))
+    (pred, n_pred), (gt, n_gt) = clouds
+    with ThreadPoolExecutor(1) as pool:  # pykdtree builds single-threaded without the GIL: build both at once
+        gt_tree = pool.submit(_kdtree, gt)
+        pred_tree = _kdtree(pred)
+        accuracy_d, accuracy_i = gt_tree.result().query(pred, k=1)
+    completeness_d, completeness_i = pred_tree.query(gt, k=1)
+    accuracy = float(accuracy_d.mean(dtype=np.float64))
+    completeness = float(completeness_d.mean(dtype=np.float64))
     chamfer = 0.5 * (accuracy + completeness)
-    if normals_pred is not None and normals_gt is not None:
-        n_pred, n_gt = _unit(normals_pred), _unit(normals_gt)
-        nc_accuracy = np.abs(np.einsum("ij,ij->i", n_pred, n_gt[accuracy_i])).mean()
-        nc_completeness = np.abs(np.einsum("ij,ij->i", n_gt, n_pred[completeness_i])).mean()
+    if n_pred is not None and n_gt is not None:
+        nc_accuracy = np.abs(np.einsum("ij,ij->i", n_pred, n_gt[accuracy_i])).mean(dtype=np.float64)
+        nc_completeness = np.abs(np.einsum("ij,ij->i", n_gt, n_pred[completeness_i])).mean(dtype=np.float64)
         normal_consistency = float(0.5 * (nc_accuracy + nc_completeness))
     else:
         normal_consistency = float("nan")
@@ -312,11 +342,12 @@ def eval_mesh(
     """
     if is_empty(mesh):
         return {**EMPTY_VALUES, "empty": True}
-    samples, sample_normals = sample_surface(mesh, n_samples, seed=seed)
-    out: dict[str, Any] = eval_pointcloud(
-        samples, sample_normals, pointcloud, normals, fscore_threshold=fscore_threshold
-    )
-    inside = inside_mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), points)
-    out["iou"] = iou(inside, occupancies)
+    with ThreadPoolExecutor(1) as pool:  # the inside test overlaps the single-threaded parts of the rest
+        inside = pool.submit(inside_mesh, np.asarray(mesh.vertices), np.asarray(mesh.faces), points)
+        samples, sample_normals = sample_surface(mesh, n_samples, seed=seed, shuffle=False)
+        out: dict[str, Any] = eval_pointcloud(
+            samples, sample_normals, pointcloud, normals, fscore_threshold=fscore_threshold
+        )
+        out["iou"] = iou(inside.result(), occupancies)
     out["empty"] = False
     return out

@@ -209,6 +209,25 @@ def test_mise_equals_naive_octree_restatement(field):
     assert np.array_equal(f, rf) and np.allclose(v, rv, atol=1e-6)
 
 
+def test_marching_cubes_crop_gives_the_uncropped_mesh():
+    """marching_cubes crops the lattice to the object's bounding box; the mesh must be skimage's on the full grid."""
+    from skimage.measure import marching_cubes as skimage_marching_cubes
+
+    from aonet.extract import PAD_VALUE, lattice_to_points
+
+    axis = (np.arange(65) / 64 - 0.5) * 1.1
+    x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
+    level = probability_to_logit(0.2)
+    for centre in ((0.15, -0.1, 0.2), (0.4, 0.0, -0.45)):  # inside the box; cut by the box's faces
+        r = np.sqrt(((x - centre[0]) / 1.0) ** 2 + ((y - centre[1]) / 0.6) ** 2 + ((z - centre[2]) / 0.8) ** 2)
+        grid = (50.0 * (0.25 - r)).astype(np.float32)
+        vertices, faces = marching_cubes(grid, level, 1.1)
+        padded = np.pad(grid, 1, constant_values=PAD_VALUE)
+        ref_v, ref_f, _, _ = skimage_marching_cubes(padded, level, gradient_direction="ascent")
+        assert len(faces) > 100 and np.array_equal(faces, ref_f)
+        np.testing.assert_allclose(vertices, lattice_to_points(ref_v.astype(np.float64) - 1.0, 64, 1.1), atol=1e-6)
+
+
 def test_empty_and_full_fields():
     empty, stats = extract_mesh(lambda p: torch.full((len(p),), -5.0))
     assert len(empty.vertices) == 0 and len(empty.faces) == 0 and stats["points_evaluated"] == 33**3

@@ -277,6 +277,16 @@ def test_folded_decoder_matches_eval_decoder():
     assert bf16.dtype == torch.float32 and (bf16 - ref).abs().max() < 0.05 * ref.abs().max()
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_relu_bits_equals_relu(dtype):
+    from aonet.models.decoder import _relu_bits_
+
+    special = torch.tensor([0.0, -0.0, 1e-40, -1e-40, float("inf"), -float("inf"), 3.5, -3.5], dtype=dtype)
+    x = torch.cat([special, torch.randn(10_000).to(dtype)])
+    out = _relu_bits_(x.clone())
+    assert torch.equal(out, torch.relu(x)) and not torch.signbit(out).any()
+
+
 def test_fold_refuses_train_mode_and_adain():
     with pytest.raises(ValueError, match="eval mode"):
         OccupancyDecoder(c_dim=8, hidden_size=8).train().fold(torch.randn(8))

@@ -163,13 +163,22 @@ class OccupancyDecoder(nn.Module):
         return FoldedDecoder(self, c, dtype=dtype)
 
 
+def _relu_bits_(x: torch.Tensor) -> torch.Tensor:
+    """In-place ReLU of a bfloat16/float16 tensor through its int16 bits: a negative value (sign bit set) is a
+    negative int16 and clamps to 0 (= +0.0); a non-negative one is unchanged. Bit-identical to `relu_` for every
+    non-NaN value (-0.0 gives +0.0), ~5x faster on CPUs, where PyTorch's half-precision element-wise kernels
+    convert through float32."""
+    x.view(torch.int16).clamp_min_(0)
+    return x
+
+
 class FoldedDecoder:
     """The eval-mode CBN decoder specialised to one code c: inference only, same logits up to rounding.
 
     Every CBN becomes a per-channel scale/shift computed once from c; the CBN after each block's fc_0 is folded
     into fc_0's weights (no ReLU between them); the biases added to the residual stream (fc_p's, each fc_1's)
     are carried as one offset folded into the next shift, and the residual add is fused into fc_1's matmul.
-    Per block that leaves one multiply-add, two matmuls and two in-place ReLUs.
+    Per block that leaves one multiply-add, two matmuls and two in-place ReLUs (on the int16 bits in bf16).
 
     With `dtype=torch.bfloat16` the two 256x256 matmuls of each block run in bf16 (AMX on recent x86 CPUs,
     tensor cores on GPUs) while the point coordinates, the residual stream, the scale/shifts and the output layer
@@ -216,12 +225,15 @@ class FoldedDecoder:
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
         """points (N, 3) -> logits (N,) float32."""
         net = points.float() @ self.w_p  # (N, hidden) float32 residual stream, without its biases
-        for s0, t0, w0, b0, w1 in self.blocks:
-            h = torch.addcmul(t0, net, s0).to(self.dtype).relu_()  # same as relu first; fewer bytes in bf16
-            h = torch.addmm(b0, h, w0).relu_()
-            if self.dtype == torch.float32:
+        if self.dtype == torch.float32:
+            for s0, t0, w0, b0, w1 in self.blocks:
+                h = torch.addcmul(t0, net, s0).relu_()
+                h = torch.addmm(b0, h, w0).relu_()
                 net = torch.addmm(net, h, w1)  # residual add fused into the matmul
-            else:
+        else:
+            for s0, t0, w0, b0, w1 in self.blocks:
+                h = _relu_bits_(torch.addcmul(t0, net, s0).to(self.dtype))
+                h = _relu_bits_(torch.addmm(b0, h, w0))
                 net += h @ w1
         h = torch.addcmul(self.t, net, self.s).relu_()
         return torch.addmm(self.b_out, h, self.w_out).squeeze(-1)
