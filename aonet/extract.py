@@ -8,6 +8,7 @@ Marching cubes is scikit-image's (Lewiner); its faces are flipped so that normal
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable
@@ -198,6 +199,17 @@ def _argwhere(mask: np.ndarray) -> np.ndarray:
     return np.stack(np.unravel_index(np.flatnonzero(mask), mask.shape), axis=1)
 
 
+def _bounds(mask: np.ndarray, margin: int = 0) -> tuple[list[int], list[int]]:
+    """Bounding box of the True entries of a non-empty 3-D mask, grown by `margin` and clipped to the array:
+    per-axis start (inclusive) and stop (exclusive) indices."""
+    lo, hi = [], []
+    for axis in range(3):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != axis)))
+        lo.append(max(int(hit[0]) - margin, 0))
+        hi.append(min(int(hit[-1]) + 1 + margin, mask.shape[axis]))
+    return lo, hi
+
+
 def _fill_from_lower_corners(values: np.ndarray, exists: np.ndarray, depth: int) -> None:
     """In place: give every lattice point that was never created the value of its lower corner, coarse to fine.
 
@@ -214,9 +226,11 @@ def _fill_from_lower_corners(values: np.ndarray, exists: np.ndarray, depth: int)
         if not missing.any():
             continue
         coarse = sub_values[::2, ::2, ::2]  # (r+1)^3: the level-l lattice, complete by now
-        m, c = sub_values.shape[0], coarse.shape[0]
-        lower = np.broadcast_to(coarse[:, None, :, None, :, None], (c, 2, c, 2, c, 2)).reshape(2 * c, 2 * c, 2 * c)
-        np.copyto(sub_values, lower[:m, :m, :m], where=missing)
+        for px, py, pz in itertools.product((0, 1), repeat=3):  # sub-lattice points 2i + p take coarse[i]
+            if px or py or pz:
+                target = sub_values[px::2, py::2, pz::2]
+                lower = coarse[: target.shape[0], : target.shape[1], : target.shape[2]]
+                np.copyto(target, lower, where=missing[px::2, py::2, pz::2])
 
 
 def mise(
@@ -273,12 +287,17 @@ def mise(
             if split is None or not split.any():
                 continue
             leaves[lvl] &= ~split
+            lo, hi = _bounds(split)  # work on the split voxels' bounding box only
+            split = split[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
             if lvl + 1 < depth:
-                leaves[lvl + 1] |= split.repeat(2, 0).repeat(2, 1).repeat(2, 2)
+                children = leaves[lvl + 1][2 * lo[0] : 2 * hi[0], 2 * lo[1] : 2 * hi[1], 2 * lo[2] : 2 * hi[2]]
+                children |= split.repeat(2, 0).repeat(2, 1).repeat(2, 2)
             half = 1 << (depth - lvl - 1)
-            corners = _voxel_lattice_points(split)
-            sub_exists = exists[::half, ::half, ::half]  # view
-            created.append(_argwhere(corners & ~sub_exists) * half)
+            corners = _voxel_lattice_points(split)  # at half spacing, from lattice point 2 * lo of the sub-lattice
+            sub_exists = exists[::half, ::half, ::half][
+                2 * lo[0] : 2 * hi[0] + 1, 2 * lo[1] : 2 * hi[1] + 1, 2 * lo[2] : 2 * hi[2] + 1
+            ]  # view
+            created.append((_argwhere(corners & ~sub_exists) + 2 * np.array(lo)) * half)
             sub_exists |= corners
         pending = np.concatenate(created) if created else np.zeros((0, 3), dtype=np.int64)
     _fill_from_lower_corners(values, exists, depth)
@@ -305,12 +324,7 @@ def marching_cubes(grid: np.ndarray, level: float, box: float) -> tuple[np.ndarr
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     # Crop to the lattice points >= level plus one on each side: every cell left out has all corners below the
     # level (no triangle), so the mesh is the same, for the cost of the object's bounding box only.
-    reach = grid >= level
-    lo, hi = [], []
-    for axis in range(3):
-        hit = np.flatnonzero(reach.any(axis=tuple(a for a in range(3) if a != axis)))
-        lo.append(max(int(hit[0]) - 1, 0))
-        hi.append(min(int(hit[-1]) + 2, grid.shape[axis]))
+    lo, hi = _bounds(grid >= level, margin=1)
     crop = grid[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
     padded = np.pad(crop, 1, mode="constant", constant_values=PAD_VALUE)
     try:
