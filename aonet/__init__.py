@@ -1,7 +1,8 @@
 """aonet: single-image 3D reconstruction with attention-based Occupancy Networks (Salvi et al., IJCNN 2020).
 
 Public API (imported lazily, so `import aonet` and the CLI start fast):
-    build_model, load_model, save_model, get_config, OccupancyNetwork, Config, ModelConfig, AonetError
+    build_model, load_model, save_model, get_config, OccupancyNetwork, Config, ModelConfig, AonetError, train,
+    Reconstructor, reconstruct_files
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ _EXPORTS = {
     "AonetError": "aonet.errors",
     "train": "aonet.training",
     "Reconstructor": "aonet.reconstruct",
+    "reconstruct_files": "aonet.reconstruct",
 }
 
 __all__ = list(_EXPORTS)

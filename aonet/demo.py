@@ -235,6 +235,13 @@ def build_demo(
     max_bytes = int(max_upload_mb * 1e6)
     category_choices = ["auto"] + [f"{reconstructor.category_name(s)} ({s})" for s in reconstructor.categories]
 
+    def user_error(message: str) -> Exception:
+        """A message for the page; the server log gets no traceback for it (bad input is not a server fault)."""
+        try:
+            return gr.Error(message, print_exception=False)
+        except TypeError:  # Gradio versions without print_exception
+            return gr.Error(message)
+
     def run_one(rec: Any, image: str, category: str | None, tag: str) -> tuple[Any, Path, Path]:
         with lock:
             result = rec.run(image, category=category, name=Path(image).name)
@@ -249,7 +256,7 @@ def build_demo(
         """Image file -> (viewer mesh, download, compare viewer mesh, compare download, framed input,
         attention overlay, details)."""
         if not image:
-            raise gr.Error("Upload an image or pick an example first.")
+            raise user_error("Upload an image or pick an example first.")
         try:
             if os.path.getsize(image) > max_bytes:
                 raise AonetError(f"{Path(image).name}: larger than the {max_upload_mb:g} MB upload limit")
@@ -270,10 +277,10 @@ def build_demo(
             return str(view), str(download), c_view and str(c_view), c_download and str(c_download), framed, \
                 overlay, "\n\n".join(text)
         except (AonetError, FileNotFoundError) as exc:
-            raise gr.Error(str(exc)) from None
+            raise user_error(str(exc)) from None
         except Exception as exc:  # unexpected: log it, tell the user, keep serving
             log.exception("reconstruction failed")
-            raise gr.Error(f"reconstruction failed: {type(exc).__name__}: {exc}") from None
+            raise user_error(f"reconstruction failed: {type(exc).__name__}: {exc}") from None
 
     def show_upload(image: str | None):
         """Uploaded file -> the upright image as decoded by aonet (or the reason it cannot be used)."""
@@ -284,7 +291,7 @@ def build_demo(
                 raise AonetError(f"{Path(image).name}: larger than the {max_upload_mb:g} MB upload limit")
             rgba, _, _ = open_image(image, name=Path(image).name, first_frame=reconstructor.image.first_frame)
         except (AonetError, FileNotFoundError) as exc:
-            raise gr.Error(str(exc)) from None
+            raise user_error(str(exc)) from None
         rgba.thumbnail((512, 512))
         return np.asarray(rgba)
 
@@ -317,7 +324,7 @@ def build_demo(
         try:
             left_mesh, right_mesh = mesh_for(left, pair), mesh_for(right, pair)
         except AonetError as exc:
-            raise gr.Error(str(exc)) from None
+            raise user_error(str(exc)) from None
         state.update(current=pair, left=left, right=right)
         status = f"Pair {len(voted) + 1} of {len(study_pairs)}. {QUESTION}"
         return pair, left_mesh, right_mesh, status, state
@@ -327,12 +334,12 @@ def build_demo(
         state = dict(state or {})
         pair = state.get("current")
         if side not in ("left", "right"):
-            raise gr.Error("vote must be 'left' or 'right'")
+            raise user_error("vote must be 'left' or 'right'")
         if not pair:
-            raise gr.Error("No pair to vote on: press 'Next pair'.")
+            raise user_error("No pair to vote on: press 'Next pair'.")
         voted = list(state.get("voted", []))
         if pair in voted:  # one vote per pair per session
-            raise gr.Error("You already voted on this pair.")
+            raise user_error("You already voted on this pair.")
         choice = state["left"] if side == "left" else state["right"]
         votes.append(state["session"], Path(pair).name, state["left"], state["right"], choice)
         state["voted"] = voted + [pair]

@@ -383,6 +383,69 @@ def export_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, file_type: str |
     return path
 
 
+@dataclass
+class FileResult:
+    """Outcome of one input of `reconstruct_files`: the written mesh, or the reason it failed."""
+
+    source: str
+    output: Path | None = None
+    result: Reconstruction | None = None
+    error: str | None = None
+
+
+def reconstruct_files(
+    rec: Reconstructor,
+    paths: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    *,
+    file_type: str = "obj",
+    category: str | None = None,
+    save_input: bool = False,
+    progress: bool = True,
+    on_result: Any = None,
+) -> list[FileResult]:
+    """Reconstruct image files one by one into `out/<stem>.<file_type>`; a bad file never stops the batch.
+
+    Args:
+        rec: the Reconstructor; paths: image files (see `expand_inputs` for folders and globs).
+        out: output folder (created). Equal stems get _1, _2, ... suffixes.
+        file_type: one of MESH_FORMATS; category: route every image to this category's model.
+        save_input: also write the framed network input as `<stem>_input.png`.
+        progress: tqdm bar on stderr (for two or more files); on_result: called with each FileResult as it is done.
+
+    Returns:
+        one FileResult per path, in order; `error` holds the reason (the file name is not repeated in it).
+    """
+    import sys
+
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    used: set[str] = set()
+    outcomes = []
+    for path in tqdm([Path(p) for p in paths], desc="reconstruct", unit="image", file=sys.stderr,
+                     disable=not progress or len(paths) < 2):  # fmt: skip
+        outcome = FileResult(str(path))
+        try:
+            outcome.result = rec.run(path, category=category, name=str(path))
+            stem, n = path.stem, 1
+            while stem in used:
+                stem, n = f"{path.stem}_{n}", n + 1
+            outcome.output = export_mesh(outcome.result.mesh, out / f"{stem}.{file_type}", file_type)
+            used.add(stem)
+            if save_input:
+                from torchvision.utils import save_image
+
+                save_image(outcome.result.image, out / f"{stem}_input.png")
+        except (AonetError, FileNotFoundError) as exc:
+            outcome.error = str(exc).removeprefix(f"{path}: ")  # messages start with the file name already
+        outcomes.append(outcome)
+        if on_result is not None:
+            on_result(outcome)
+    return outcomes
+
+
 def expand_inputs(items: Sequence[str]) -> tuple[list[Path], list[tuple[str, str]]]:
     """Command-line inputs -> (image paths in order, [(item, reason)] for items that matched nothing).
 

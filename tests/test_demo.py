@@ -81,10 +81,11 @@ def test_reconstruct_endpoint_returns_meshes(server, tmp_path):
     assert "no attention" in details and "attention 1-2" in details and "encode" in details
 
 
-def test_errors_are_reported_and_the_app_keeps_serving(server, tmp_path):
+def test_errors_are_reported_and_the_app_keeps_serving(server, tmp_path, capfd):
     from gradio_client import handle_file
 
     client, _ = server
+    capfd.readouterr()
     (tmp_path / "broken.png").write_bytes(b"definitely not a png")
     with pytest.raises(Exception, match=r"broken\.png: not an image"):
         client.predict(handle_file(str(tmp_path / "broken.png")), "auto", api_name="/reconstruct")
@@ -92,6 +93,7 @@ def test_errors_are_reported_and_the_app_keeps_serving(server, tmp_path):
     Image.fromarray(big).save(tmp_path / "big.png")  # ~120 kB > the 0.05 MB limit of this demo
     with pytest.raises(Exception, match="upload limit"):
         client.predict(handle_file(str(tmp_path / "big.png")), "auto", api_name="/reconstruct")
+    assert "Traceback" not in capfd.readouterr().err  # bad input is the user's error, not logged as a crash
     Image.fromarray(photo()).save(tmp_path / "ok.png")
     view = client.predict(handle_file(str(tmp_path / "ok.png")), "auto", api_name="/reconstruct")[0]
     assert len(trimesh.load(view, force="mesh").faces) > 0

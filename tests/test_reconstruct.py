@@ -15,7 +15,7 @@ from aonet.config import get_config
 from aonet.device import select_device
 from aonet.ensemble import load_manifest, write_manifest
 from aonet.errors import AonetError
-from aonet.reconstruct import Reconstructor, expand_inputs, export_mesh
+from aonet.reconstruct import Reconstructor, expand_inputs, export_mesh, reconstruct_files
 from aonet.router import Router, RouterConfig, load_router, save_router
 
 FAST = {"resolution0": 8, "upsampling_steps": 1}
@@ -141,6 +141,23 @@ def test_export_formats_and_empty_mesh(rec, tmp_path):
         export_mesh(trimesh.Trimesh(), tmp_path / "e.obj")
     with pytest.raises(AonetError, match="format"):
         export_mesh(mesh, tmp_path / "m.xyz")
+
+
+def test_reconstruct_files_goes_on_past_bad_files(rec, tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    Image.fromarray(photo()).save(tmp_path / "a" / "x.png")
+    Image.fromarray(photo(colour=(0, 90, 200))).save(tmp_path / "b" / "x.png")  # same stem
+    (tmp_path / "bad.png").write_bytes(b"")
+    seen = []
+    outcomes = reconstruct_files(rec, [tmp_path / "a" / "x.png", tmp_path / "bad.png", tmp_path / "b" / "x.png"],
+                                 tmp_path / "out", file_type="off", save_input=True, progress=False,
+                                 on_result=seen.append)
+    assert seen == outcomes and [o.error is None for o in outcomes] == [True, False, True]
+    assert "empty file" in outcomes[1].error and not outcomes[1].error.startswith(str(tmp_path))
+    assert [o.output.name for o in (outcomes[0], outcomes[2])] == ["x.off", "x_1.off"]
+    assert (tmp_path / "out" / "x_input.png").is_file()
+    assert len(trimesh.load(outcomes[2].output).faces) == len(outcomes[2].result.mesh.faces) > 0
 
 
 def test_expand_inputs(tmp_path):

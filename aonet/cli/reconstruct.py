@@ -97,47 +97,32 @@ def load_reconstructor(args: argparse.Namespace):
 
 
 def run_reconstruct(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from tqdm import tqdm
 
     from aonet.errors import AonetError
-    from aonet.reconstruct import expand_inputs, export_mesh
+    from aonet.reconstruct import FileResult, expand_inputs, reconstruct_files
 
     if args.threshold is not None and not 0.0 < args.threshold < 1.0:
         raise AonetError(f"--threshold must be in (0, 1), got {args.threshold}")
     paths, failures = expand_inputs(args.images)
     rec = load_reconstructor(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    used: set[str] = set()
-    done = 0
-    for path in tqdm(paths, desc="reconstruct", unit="image", file=sys.stderr, disable=len(paths) < 2):
-        try:
-            result = rec.run(path, category=args.category, name=str(path))
-            stem = path.stem
-            n = 1
-            while stem in used:
-                stem, n = f"{path.stem}_{n}", n + 1
-            target = export_mesh(result.mesh, out / f"{stem}.{args.format}", args.format)
-            used.add(stem)
-            if args.save_input:
-                from torchvision.utils import save_image
 
-                save_image(result.image, out / f"{stem}_input.png")
-        except (AonetError, FileNotFoundError) as exc:
-            reason = str(exc).removeprefix(f"{path}: ")  # messages start with the file name already
-            failures.append((str(path), reason))
-            tqdm.write(f"FAILED {path}: {reason}", file=sys.stderr)
-            continue
-        t = result.timings
-        route = f"  model {result.route.describe()}" if result.route.reason != "single" else ""
-        tqdm.write(f"{path} -> {target}  {len(result.mesh.faces)} faces  {t['total']:.2f} s (prepare {t['prepare']:.2f}, "
-                   f"encode {t['encode']:.2f}, extract {t['extract']:.2f}){route}")
-        for note in result.info.notes:
+    def report(o: FileResult) -> None:
+        if o.error is not None:
+            tqdm.write(f"FAILED {o.source}: {o.error}", file=sys.stderr)
+            return
+        r, t = o.result, o.result.timings
+        route = f"  model {r.route.describe()}" if r.route.reason != "single" else ""
+        tqdm.write(f"{o.source} -> {o.output}  {len(r.mesh.faces)} faces  {t['total']:.2f} s (prepare "
+                   f"{t['prepare']:.2f}, encode {t['encode']:.2f}, extract {t['extract']:.2f}){route}")
+        for note in r.info.notes:
             tqdm.write(f"  note: {note}")
-        done += 1
-    print(f"{done} of {done + len(failures)} image(s) reconstructed into {out}")
+
+    outcomes = reconstruct_files(rec, paths, args.out, file_type=args.format, category=args.category,
+                                 save_input=args.save_input, on_result=report)
+    failures += [(o.source, o.error) for o in outcomes if o.error is not None]
+    done = sum(o.error is None for o in outcomes)
+    print(f"{done} of {done + len(failures)} image(s) reconstructed into {args.out}")
     if failures:
         print(f"{len(failures)} failed:", file=sys.stderr)
         for name, reason in failures:
