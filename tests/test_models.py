@@ -292,3 +292,11 @@ def test_fold_refuses_train_mode_and_adain():
         OccupancyDecoder(c_dim=8, hidden_size=8).train().fold(torch.randn(8))
     with pytest.raises(ValueError, match="AdaIN"):
         OccupancyDecoder(c_dim=8, hidden_size=8, norm="adain").eval().fold(torch.randn(8))
+
+
+@pytest.mark.parametrize("preset", ["tiny", "tiny+attn34"])
+def test_parameter_counts_cover_every_parameter(preset):
+    model = build_model(preset)
+    rows = model.parameter_counts()
+    assert sum(n for _, n in rows) == sum(p.numel() for p in model.parameters())
+    assert len(rows) == len({name for name, _ in rows}) == 5 + len(model.encoder.attention) + len(model.decoder.blocks)

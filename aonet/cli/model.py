@@ -19,20 +19,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_convert)
 
 
-def parameter_table(model) -> list[tuple[str, int]]:
-    """(module name, parameter count) for the encoder backbone, attention blocks, encoder fc and decoder."""
-    rows = [("encoder.features (ResNet)", sum(p.numel() for p in model.encoder.features.parameters()))]
-    for name, block in model.encoder.attention.items():
-        rows.append((f"encoder.attention[{name}]", sum(p.numel() for p in block.parameters())))
-    rows.append(("encoder.fc", sum(p.numel() for p in model.encoder.fc.parameters())))
-    rows.append(("decoder.fc_p", sum(p.numel() for p in model.decoder.fc_p.parameters())))
-    for i, block in enumerate(model.decoder.blocks):
-        rows.append((f"decoder.blocks[{i}]", sum(p.numel() for p in block.parameters())))
-    rows.append(("decoder.norm", sum(p.numel() for p in model.decoder.norm.parameters())))
-    rows.append(("decoder.fc_out", sum(p.numel() for p in model.decoder.fc_out.parameters())))
-    return rows
-
-
 def run_info(args: argparse.Namespace) -> int:
     import json
 
@@ -52,7 +38,7 @@ def run_info(args: argparse.Namespace) -> int:
     print("model config:", json.dumps(config_to_dict(model.config)))
     if args.modules:
         print(model)
-    rows = parameter_table(model)
+    rows = model.parameter_counts()
     width = max(len(n) for n, _ in rows)
     for name, count in rows:
         print(f"  {name:<{width}}  {count:>12,}")

@@ -62,6 +62,20 @@ class OccupancyNetwork(nn.Module):
         """points (B, T, 3), images (B, 3, H, W) -> logits (B, T)."""
         return self.decode(points, self.encode(images))
 
+    def parameter_counts(self) -> list[tuple[str, int]]:
+        """(part, parameter count) for the encoder backbone, each attention block, the encoder fc and the
+        decoder's layers, in forward order (what `aonet info` prints)."""
+
+        def count(module: nn.Module) -> int:
+            return sum(p.numel() for p in module.parameters())
+
+        enc, dec = self.encoder, self.decoder
+        rows = [("encoder.features (ResNet)", count(enc.features))]
+        rows += [(f"encoder.attention[{name}]", count(block)) for name, block in enc.attention.items()]
+        rows += [("encoder.fc", count(enc.fc)), ("decoder.fc_p", count(dec.fc_p))]
+        rows += [(f"decoder.blocks[{i}]", count(block)) for i, block in enumerate(dec.blocks)]
+        return rows + [("decoder.norm", count(dec.norm)), ("decoder.fc_out", count(dec.fc_out))]
+
 
 def build_model(preset_or_config: str | ModelConfig | object = "onet") -> OccupancyNetwork:
     """Build an OccupancyNetwork from a preset name ("onet", "attn12", "tiny+attn34", ...), a ModelConfig, or
