@@ -20,6 +20,7 @@ from torch.utils.data import Dataset
 from aonet.data.categories import NAMES, SYNSETS, resolve_category
 from aonet.data.render import IMAGE_DIR, normalized_world_mat
 from aonet.errors import AonetError
+from aonet.images import to_tensor
 
 __all__ = ["SYNSETS", "ShapeNetDataset", "load_sample_dir", "resolve_category"]
 
@@ -123,10 +124,9 @@ def _load_image(path: Path, size: int) -> torch.Tensor:
             img = img.convert("RGB")
             if img.size != (size, size):
                 img = img.resize((size, size), Image.BILINEAR)
-            array = np.asarray(img, dtype=np.float32) / 255.0
+            return to_tensor(img)
     except OSError as exc:
         raise AonetError(f"{path}: corrupt image ({exc})") from exc
-    return torch.from_numpy(array).permute(2, 0, 1).contiguous()
 
 
 class ShapeNetDataset(Dataset):
