@@ -218,7 +218,7 @@ def _kdtree(points: np.ndarray) -> Any:
 
 def nearest_neighbours(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each source point (N, 3), the Euclidean distance (N,) float to and index (N,) of its nearest target
-    point (M, 3) (exact, pykdtree). Queries run in Morton order (about 1.5x faster than random order on 100k)."""
+    point (M, 3) (exact, pykdtree). Queries run in Morton order (about 1.4x faster than random order on 100k)."""
     source = np.ascontiguousarray(source, dtype=np.float32)
     order = _spatial_order(source) if len(source) > 1 else np.arange(len(source))
     distance, index = _kdtree(target).query(source[order], k=1)
