@@ -71,13 +71,22 @@ class ModelField:
             than half of the points so far needed it the field switches to plain fp32 for good (`bf16` becomes
             False).
         margin_factor: see `check_bf16`.
+        compile: run the main decoding path (bf16 if `bf16`, else fp32) through torch.compile (see
+            `aonet.models.decoder.FoldedDecoder`; opt-in: ~10 s on the first call, needs a C++ compiler).
 
     Attributes:
         level: logit of the surface (None: no check). points_rechecked: points recomputed in fp32 so far.
     """
 
     def __init__(
-        self, model: Any, code: torch.Tensor, *, bf16: bool = False, check_bf16: bool = True, margin_factor: float = 2.0
+        self,
+        model: Any,
+        code: torch.Tensor,
+        *,
+        bf16: bool = False,
+        check_bf16: bool = True,
+        margin_factor: float = 2.0,
+        compile: bool = False,
     ) -> None:
         self.model = model
         self.margin_factor = margin_factor
@@ -94,9 +103,9 @@ class ModelField:
         self._folded: dict[bool, Any] = {}
         decoder = getattr(model, "decoder", None)
         if hasattr(decoder, "fold") and not decoder.training and getattr(decoder.norm, "bn", None) is not None:
-            self._folded[False] = decoder.fold(self.code)
+            self._folded[False] = decoder.fold(self.code, compile=compile and not bf16)
             if bf16:
-                self._folded[True] = decoder.fold(self.code, dtype=torch.bfloat16)
+                self._folded[True] = decoder.fold(self.code, dtype=torch.bfloat16, compile=compile)
 
     def _decode(self, points: torch.Tensor, bf16: bool) -> torch.Tensor:
         n = len(points)
@@ -505,6 +514,8 @@ class ExtractOptions:
     bf16 is fast (`aonet.device.fast_bf16`: AMX CPUs, CUDA GPUs), False = plain fp32."""
     chunk: int | None = None
     """Points per decoder call; None = 4096 on the CPU, 65536 on GPUs."""
+    compile: bool = False
+    """torch.compile the folded decoder (faster decoding after a ~10 s first call; needs a C++ compiler)."""
 
     def extract(self, model: Any, code: torch.Tensor, *, tau: float = 0.2,
                 device: torch.device | str | None = None) -> tuple[trimesh.Trimesh, dict[str, Any]]:
@@ -512,7 +523,8 @@ class ExtractOptions:
 
         `tau` is the surface probability used when `threshold` is None (the run's own)."""
         return extract_mesh(
-            ModelField(model, code, bf16=fast_bf16(code.device) if self.bf16 is None else self.bf16),
+            ModelField(model, code, bf16=fast_bf16(code.device) if self.bf16 is None else self.bf16,
+                       compile=self.compile),
             resolution0=self.resolution0,
             upsampling_steps=self.upsampling_steps,
             threshold=self.threshold if self.threshold is not None else tau,

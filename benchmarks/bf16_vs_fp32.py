@@ -4,7 +4,8 @@ Builds a small synthetic set (3 categories x 8 shapes, 137 px), trains the full-
 steps (bf16 autocast, channels-last; ~2.5 min for 150 steps on 2 cores), then extracts each test shape's mesh
 (MISE 32 -> 128) with the fp32 folded decoder, with bf16 + the fp32 re-check near the surface (the bf16 path:
 `aonet reconstruct`'s default on AMX CPUs, `aonet generate --bf16`) at margins 2x (shipped) and 4x, and with
-unchecked bf16, and reports seconds per mesh (extract_mesh only; encoding adds ~0.03 s) and the
+unchecked bf16, and the bf16 path through torch.compile (`--compile`; its first call, which compiles, is the
+untimed warm-up), and reports seconds per mesh (extract_mesh only; encoding adds ~0.03 s) and the
 IoU of each mesh against the fp32 mesh on 100k uniform points.
 
     .venv/bin/python benchmarks/bf16_vs_fp32.py [--out /tmp/aonet_bf16] [--steps 150] [--shapes 4]
@@ -54,6 +55,7 @@ def main() -> None:
     points = np.random.default_rng(0).uniform(-0.55, 0.55, (100_000, 3))
     variants = {"fp32": {}, "bf16 checked (the bf16 path)": {"bf16": True},
                 "bf16 checked, margin x4": {"bf16": True, "margin_factor": 4.0},
+                "bf16 checked + torch.compile": {"bf16": True, "compile": True},
                 "bf16 unchecked": {"bf16": True, "check_bf16": False}}
     print("| shape | path | s per mesh | points | re-checked in fp32 | IoU vs fp32 mesh |")
     print("|---|---|---:|---:|---:|---:|")

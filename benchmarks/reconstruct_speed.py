@@ -7,7 +7,7 @@ random weights with the decoder's output bias shifted so that about 30% of the b
 a real surface; such a random field is nearly flat, so the bf16 re-check gives up and decodes in fp32 (pass
 --run with a trained model for the numbers a user sees).
 
-    .venv/bin/python benchmarks/reconstruct_speed.py [--run RUN] [--preset onet] [--threads 2] [--reps 5]
+    .venv/bin/python benchmarks/reconstruct_speed.py [--run RUN] [--preset onet] [--threads 2] [--reps 5] [--compile]
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--device", default="auto")
+    p.add_argument("--compile", action="store_true", help="also time the default path with --compile (torch.compile)")
     args = p.parse_args()
 
     import torch
@@ -79,15 +80,21 @@ def main() -> None:
     print(f"cold start: imports {t_imports:.2f} s + load {t_load:.2f} s + first image {t_first:.2f} s "
           f"= {t_imports + t_load + t_first:.2f} s  (mesh {len(first.mesh.faces):,} faces, "
           f"{first.stats['points_evaluated']:,} points)")
-    for bf16 in (None, False):
-        rec.extract.bf16 = bf16
-        rec.run(image)  # warm-up
+    variants = [("default", None, False), ("fp32 (--no-bf16)", False, False)]
+    if args.compile:
+        variants.append(("default + --compile", None, True))
+    for label, bf16, compile in variants:
+        rec.extract.bf16, rec.extract.compile = bf16, compile
+        t0 = time.perf_counter()
+        rec.run(image)  # warm-up (with --compile: compiles the decoder)
+        warm_up = time.perf_counter() - t0
         results = [rec.run(image) for _ in range(args.reps)]
         med = {k: statistics.median(r.timings[k] for r in results) for k in results[0].timings}
         stages = ", ".join(f"{k} {med[k] * 1000:.0f} ms" for k in ("prepare", "encode", "field", "marching_cubes"))
-        print(f"warm {'default' if bf16 is None else 'fp32 (--no-bf16)'}: {med['total']:.3f} s per image (median of {args.reps}; "
+        print(f"warm {label}: {med['total']:.3f} s per image (median of {args.reps}; "
               f"min {min(r.timings['total'] for r in results):.3f} s): {stages}, other extraction "
-              f"{(med['extract'] - med['field'] - med['marching_cubes']) * 1000:.0f} ms")
+              f"{(med['extract'] - med['field'] - med['marching_cubes']) * 1000:.0f} ms"
+              + (f"; first call {warm_up:.1f} s" if compile else ""))
 
 
 if __name__ == "__main__":

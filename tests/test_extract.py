@@ -360,3 +360,20 @@ def test_refinement_through_a_model_field():
     refined, stats = ExtractOptions(resolution0=16, upsampling_steps=1, refine_steps=3).extract(model, model.code)
     assert stats["seconds"]["refine"] > 0 and len(refined.faces) == len(plain.faces)
     assert not np.allclose(refined.vertices, plain.vertices)
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_compile_option_reaches_the_main_decoding_path(bf16, monkeypatch):
+    """ExtractOptions(compile=True) compiles the path that decodes every point (bf16 when on), not the fp32
+    re-check; with torch.compile unusable the mesh is the eager one."""
+    from aonet.extract import ExtractOptions
+    from aonet.models import decoder as D
+
+    monkeypatch.setattr(D, "_COMPILED", {"failed": "test: no compiler"})
+    model = _DecoderOnly()
+    field = ModelField(model, model.code, bf16=bf16, compile=True)
+    assert field._folded[bf16].compile and (not bf16 or not field._folded[False].compile)
+    options = dict(resolution0=16, upsampling_steps=1, bf16=bf16)
+    compiled, _ = ExtractOptions(**options, compile=True).extract(model, model.code)
+    eager, _ = ExtractOptions(**options).extract(model, model.code)
+    assert np.array_equal(compiled.faces, eager.faces) and np.allclose(compiled.vertices, eager.vertices)

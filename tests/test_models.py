@@ -300,3 +300,44 @@ def test_parameter_counts_cover_every_parameter(preset):
     rows = model.parameter_counts()
     assert sum(n for _, n in rows) == sum(p.numel() for p in model.parameters())
     assert len(rows) == len({name for name, _ in rows}) == 5 + len(model.encoder.attention) + len(model.decoder.blocks)
+
+
+def test_folded_compile_falls_back_to_eager_with_a_warning(monkeypatch, caplog):
+    from aonet.models import decoder as D
+
+    calls = []
+
+    def broken_compile(fn, **kwargs):
+        calls.append(kwargs)
+
+        def run(*args):
+            raise RuntimeError("no C++ compiler found")
+
+        return run
+
+    monkeypatch.setattr(D, "_COMPILED", {})
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    dec = _randomised_eval_decoder(c_dim=16, hidden_size=32, n_blocks=2)
+    c, points = torch.randn(1, 16), torch.rand(500, 3) - 0.5
+    for dtype in (torch.float32, torch.bfloat16):
+        with caplog.at_level("WARNING", logger="aonet.models.decoder"):
+            out = dec.fold(c, dtype, compile=True)(points)
+        assert torch.equal(out, dec.fold(c, dtype)(points))
+    assert len(calls) == 1 and calls[0] == {"dynamic": True}  # tried once per process, then eager for good
+    assert sum("no C++ compiler" in r.getMessage() for r in caplog.records) == 1
+
+
+@pytest.mark.slow
+def test_folded_compile_matches_eager():
+    """Needs a working torch.compile (a C++ compiler on the CPU); ~10-20 s."""
+    from aonet.models import decoder as D
+
+    D._COMPILED.clear()
+    dec = _randomised_eval_decoder(c_dim=16, hidden_size=32, n_blocks=2)
+    c, points = torch.randn(1, 16), torch.rand(3000, 3) - 0.5
+    for dtype, tol in ((torch.bfloat16, 0.05), (torch.float32, 1e-4)):
+        ref = dec.fold(c, dtype)(points)
+        for n in (3000, 1234):  # dynamic shapes: one compilation serves every chunk size
+            out = dec.fold(c, dtype, compile=True)(points[:n])
+            assert "failed" not in D._COMPILED, D._COMPILED.get("failed")
+            assert (out - ref[:n]).abs().max() <= tol * ref.abs().max()

@@ -24,6 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "and GPUs, meshes within IoU 0.997 of fp32 (default fp32, so that scores do not depend on "
                         "the hardware)")
     p.add_argument("--chunk", type=int, help="points per decoder call (default: 4096 on CPU, 65536 on GPU)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the decoder (faster after a ~10 s first mesh; needs a C++ compiler)")
     p.add_argument("--limit", type=int, help="only the first N shapes of each category")
     p.add_argument("--overwrite", action="store_true", help="regenerate meshes that already exist")
     p.add_argument("--no-inputs", action="store_true", help="do not write the input images")
@@ -53,6 +55,7 @@ def run_generate(args: argparse.Namespace) -> int:
     options = ExtractOptions(
         resolution0=args.resolution0, upsampling_steps=args.upsampling_steps, threshold=args.threshold,
         dense=args.dense, simplify=args.simplify, refine_steps=args.refine_steps, bf16=args.bf16, chunk=args.chunk,
+        compile=args.compile,
     )  # fmt: skip
     summary = generate(
         args.run, args.data, args.split, args.out, categories=args.categories, options=options, device=args.device,

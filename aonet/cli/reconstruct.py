@@ -65,6 +65,9 @@ def _add_extract_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                    help="bfloat16 decoder matmuls, near-surface points re-checked in fp32 (default: on where bf16 is "
                         "fast: AMX CPUs, CUDA GPUs; --no-bf16: plain fp32)")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the decoder: ~1.3-1.5x faster decoding after a ~10 s first image (needs a C++ "
+                        "compiler; falls back to eager with a warning)")
     p.add_argument("--foreground-ratio", type=float, default=None,
                    help="object's longest side over the image side after recentring (default 0.8; 0 = keep framing)")
     p.add_argument("--background", default="auto", choices=("auto", "remove", "keep"),
@@ -82,7 +85,8 @@ def _options(args: argparse.Namespace) -> dict:
     ratio = DEFAULT_FOREGROUND_RATIO if ratio is None else (None if ratio == 0 else ratio)
     return {
         "extract": ExtractOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps,
-                                  dense=args.dense, threshold=args.threshold, simplify=args.simplify, bf16=args.bf16),
+                                  dense=args.dense, threshold=args.threshold, simplify=args.simplify, bf16=args.bf16,
+                                  compile=args.compile),
         "image": ImageOptions(foreground_ratio=ratio, background=args.background, first_frame=args.first_frame),
     }
 

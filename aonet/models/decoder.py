@@ -9,12 +9,15 @@ In eval mode CBN is folded into one per-sample scale and shift (a single fused m
 
 from __future__ import annotations
 
-from typing import Literal
+import logging
+from typing import Any, Literal
 
 import torch
 from torch import nn
 
 from aonet.errors import AonetError
+
+log = logging.getLogger(__name__)
 
 
 class ConditionalNorm(nn.Module):
@@ -157,10 +160,10 @@ class OccupancyDecoder(nn.Module):
             net = block(net, c)
         return self.fc_out(self.norm(net, c, relu=True)).squeeze(-1)
 
-    def fold(self, c: torch.Tensor, dtype: torch.dtype = torch.float32) -> FoldedDecoder:
+    def fold(self, c: torch.Tensor, dtype: torch.dtype = torch.float32, *, compile: bool = False) -> FoldedDecoder:
         """Specialise this eval-mode CBN decoder to one code c (c_dim,) or (1, c_dim): a callable mapping points
         (N, 3) -> logits (N,), for fast mesh extraction. See FoldedDecoder."""
-        return FoldedDecoder(self, c, dtype=dtype)
+        return FoldedDecoder(self, c, dtype=dtype, compile=compile)
 
 
 def _relu_bits_(x: torch.Tensor) -> torch.Tensor:
@@ -170,6 +173,37 @@ def _relu_bits_(x: torch.Tensor) -> torch.Tensor:
     convert through float32."""
     x.view(torch.int16).clamp_min_(0)
     return x
+
+
+def _folded_logits(points: torch.Tensor, w_p: torch.Tensor, blocks: tuple, s: torch.Tensor, t: torch.Tensor,
+                   w_out: torch.Tensor, b_out: torch.Tensor) -> torch.Tensor:
+    """FoldedDecoder's computation in plain operations, for torch.compile to fuse (`FoldedDecoder(compile=True)`)."""
+    net = points.float() @ w_p
+    for s0, t0, w0, b0, w1 in blocks:
+        h = torch.relu(torch.addcmul(t0, net, s0)).to(w0.dtype)
+        h = torch.relu(torch.addmm(b0, h, w0))
+        net = net + (h @ w1).float()
+    return torch.addmm(b_out, torch.relu(torch.addcmul(t, net, s)), w_out).squeeze(-1)
+
+
+_COMPILED: dict[str, Any] = {}
+"""Process-wide torch.compile of `_folded_logits` ("fn"), or the reason it failed ("failed")."""
+
+
+def _compiled_logits(*args: Any) -> torch.Tensor | None:
+    """`_folded_logits` through torch.compile (built on first use, dynamic shapes: one compilation for every
+    chunk size); None once compiling has failed (no C++ compiler, unsupported backend), after one warning."""
+    if "failed" in _COMPILED:
+        return None
+    try:
+        if "fn" not in _COMPILED:
+            log.info("compiling the folded decoder with torch.compile (first call only, ~10 s on a CPU)")
+            _COMPILED["fn"] = torch.compile(_folded_logits, dynamic=True)
+        return _COMPILED["fn"](*args)
+    except Exception as exc:  # an optional accelerator: say why, then decode without it
+        _COMPILED["failed"] = f"{type(exc).__name__}: {exc}"
+        log.warning("torch.compile of the decoder failed, decoding without it (%s)", str(exc).splitlines()[0][:200])
+        return None
 
 
 class FoldedDecoder:
@@ -185,10 +219,15 @@ class FoldedDecoder:
     stay float32: rounding the coordinates or the stream to bf16 (8-bit mantissa; 0.002 in coordinates is a
     quarter of a 128^3 cell) doubled the logit error for ~10% of the time.
     Built by `OccupancyDecoder.fold(c)` on the decoder's device; call it with points (N, 3) -> logits (N,).
+    With `compile`, calls go through torch.compile of the same computation in plain operations (the compiler
+    fuses the element-wise passes between the matmuls: ~1.3-1.5x faster bf16 decoding on a 2-core AMX CPU; the
+    first call compiles for ~10 s and needs a C++ compiler, and a failure falls back to eager with a warning).
     """
 
     @torch.no_grad()
-    def __init__(self, decoder: OccupancyDecoder, c: torch.Tensor, dtype: torch.dtype = torch.float32):
+    def __init__(
+        self, decoder: OccupancyDecoder, c: torch.Tensor, dtype: torch.dtype = torch.float32, compile: bool = False
+    ):
         if decoder.training:
             raise ValueError("fold() needs the decoder in eval mode (BatchNorm running statistics)")
         if decoder.norm.bn is None:
@@ -203,6 +242,7 @@ class FoldedDecoder:
             return t.detach().to(dtype).contiguous()
 
         self.dtype = dtype
+        self.compile = compile
         self.w_p = tensor(decoder.fc_p.weight.t())  # (3, hidden); its bias travels in `offset`
         offset = decoder.fc_p.bias  # what the residual stream is missing: sum of the biases added to it
         blocks = []  # per block: (s0, t0, w0, b0, w1), plain tensors (no module lookups per call)
@@ -224,6 +264,10 @@ class FoldedDecoder:
     @torch.no_grad()
     def __call__(self, points: torch.Tensor) -> torch.Tensor:
         """points (N, 3) -> logits (N,) float32."""
+        if self.compile:
+            logits = _compiled_logits(points, self.w_p, self.blocks, self.s, self.t, self.w_out, self.b_out)
+            if logits is not None:
+                return logits
         net = points.float() @ self.w_p  # (N, hidden) float32 residual stream, without its biases
         if self.dtype == torch.float32:
             for s0, t0, w0, b0, w1 in self.blocks:
