@@ -230,6 +230,13 @@ def build_demo(
         example_paths = [Path(p) for p in examples]
     else:
         example_paths = sorted(p for p in Path(examples).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    for rec in (reconstructor, compare):  # with --compile, compile now rather than on the first visitor's image
+        if rec is not None and getattr(rec.extract, "compile", False) and example_paths:
+            log.info("warming up (torch.compile) on %s", example_paths[0].name)
+            try:
+                rec.run(example_paths[0])
+            except AonetError as exc:
+                log.warning("warm-up on %s failed: %s", example_paths[0].name, exc)
     votes = VoteBook(Path(votes_path))
     lock = threading.Lock()  # one reconstruction per model at a time (torch threads are shared anyway)
     max_bytes = int(max_upload_mb * 1e6)

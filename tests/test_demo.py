@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import socket
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -123,6 +124,20 @@ def test_user_study_one_vote_per_pair(server):
     other.predict(api_name="/vote_left")
     rows = list(csv.DictReader(open(root / "votes.csv")))
     assert len(rows) == 3 and rows[2]["session"] != rows[0]["session"]
+
+
+def test_compile_warms_up_before_serving(runs, tmp_path, monkeypatch):
+    """With ExtractOptions(compile=True) the app reconstructs one example while it is built (so the first visitor
+    does not wait for the compiler); here torch.compile is unusable, so the warm-up must fall back quietly."""
+    from aonet.models import decoder as D
+
+    monkeypatch.setattr(D, "_COMPILED", {"failed": "test: no compiler"})
+    Image.fromarray(photo()).save(tmp_path / "example.png")
+    rec = Reconstructor.from_run(runs["plain"], device="cpu", extract={**FAST, "compile": True})
+    seen = []
+    monkeypatch.setattr(rec, "run", lambda image, **kw: seen.append(Path(image).name) or Reconstructor.run(rec, image, **kw))
+    build_demo(rec, examples=[tmp_path / "example.png"], votes_path=tmp_path / "v.csv", work_dir=tmp_path / "w")
+    assert seen == ["example.png"]
 
 
 def test_attention_overlay(runs):

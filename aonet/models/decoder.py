@@ -202,7 +202,8 @@ def _compiled_logits(*args: Any) -> torch.Tensor | None:
         return _COMPILED["fn"](*args)
     except Exception as exc:  # an optional accelerator: say why, then decode without it
         _COMPILED["failed"] = f"{type(exc).__name__}: {exc}"
-        log.warning("torch.compile of the decoder failed, decoding without it (%s)", str(exc).splitlines()[0][:200])
+        first_line = (str(exc).splitlines() or [type(exc).__name__])[0][:200]
+        log.warning("torch.compile of the decoder failed, decoding without it (%s)", first_line)
         return None
 
 
