@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -402,7 +402,7 @@ def reconstruct_files(
     category: str | None = None,
     save_input: bool = False,
     progress: bool = True,
-    on_result: Any = None,
+    on_result: Callable[[FileResult], Any] | None = None,
 ) -> list[FileResult]:
     """Reconstruct image files one by one into `out/<stem>.<file_type>`; a bad file never stops the batch.
 

@@ -66,7 +66,7 @@ def _add_extract_args(p: argparse.ArgumentParser) -> None:
                    help="bfloat16 decoder matmuls, near-surface points re-checked in fp32 (default: on where bf16 is "
                         "fast: AMX CPUs, CUDA GPUs; --no-bf16: plain fp32)")
     p.add_argument("--compile", action="store_true",
-                   help="torch.compile the decoder: ~1.3-1.5x faster decoding after a ~10 s first image (needs a C++ "
+                   help="torch.compile the decoder: ~1.3x faster bf16 decoding after a 5-10 s first image (needs a C++ "
                         "compiler; falls back to eager with a warning)")
     p.add_argument("--foreground-ratio", type=float, default=None,
                    help="object's longest side over the image side after recentring (default 0.8; 0 = keep framing)")

@@ -221,7 +221,7 @@ class FoldedDecoder:
     quarter of a 128^3 cell) doubled the logit error for ~10% of the time.
     Built by `OccupancyDecoder.fold(c)` on the decoder's device; call it with points (N, 3) -> logits (N,).
     With `compile`, calls go through torch.compile of the same computation in plain operations (the compiler
-    fuses the element-wise passes between the matmuls: ~1.3-1.5x faster bf16 decoding on a 2-core AMX CPU; the
+    fuses the element-wise passes between the matmuls: ~1.25-1.45x faster bf16 decoding on a 2-core AMX CPU; the
     first call compiles for ~10 s and needs a C++ compiler, and a failure falls back to eager with a warning).
     """
 
