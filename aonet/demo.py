@@ -231,7 +231,7 @@ def build_demo(
     else:
         example_paths = sorted(p for p in Path(examples).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     for rec in (reconstructor, compare):  # with --compile, compile now rather than on the first visitor's image
-        if rec is not None and getattr(rec.extract, "compile", False) and example_paths:
+        if rec is not None and rec.extract.compile and example_paths:
             log.info("warming up (torch.compile) on %s", example_paths[0].name)
             try:
                 rec.run(example_paths[0])

@@ -199,6 +199,8 @@ def sample_surface(
 def _spatial_order(points: np.ndarray, bits: int = 8) -> np.ndarray:
     """Permutation that sorts (N, 3) points along a Morton (Z-order) curve over their bounding box, so that
     consecutive points are close: nearest-neighbour queries in that order share tree paths in cache."""
+    if len(points) < 2:
+        return np.arange(len(points))
     columns = np.ascontiguousarray(points.T)  # (3, N): fast per-axis reductions
     low = columns.min(axis=1, keepdims=True)
     scale = ((1 << bits) - 1e-3) / max(float((columns.max(axis=1, keepdims=True) - low).max()), 1e-12)
@@ -220,7 +222,7 @@ def nearest_neighbours(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarr
     """For each source point (N, 3), the Euclidean distance (N,) float to and index (N,) of its nearest target
     point (M, 3) (exact, pykdtree). Queries run in Morton order (about 1.4x faster than random order on 100k)."""
     source = np.ascontiguousarray(source, dtype=np.float32)
-    order = _spatial_order(source) if len(source) > 1 else np.arange(len(source))
+    order = _spatial_order(source)
     distance, index = _kdtree(target).query(source[order], k=1)
     out_distance = np.empty(len(source), dtype=np.float64)
     out_index = np.empty(len(source), dtype=np.int64)
@@ -273,7 +275,7 @@ def eval_pointcloud(
     clouds = []
     for points, normals in ((points_pred, normals_pred), (points_gt, normals_gt)):
         points = np.ascontiguousarray(points, dtype=np.float32)
-        order = _spatial_order(points) if len(points) > 1 else np.arange(len(points))
+        order = _spatial_order(points)
         clouds.append((points[order], None if normals is None else _unit(normals)[order]))
     (pred, n_pred), (gt, n_gt) = clouds
     with ThreadPoolExecutor(1) as pool:  # pykdtree builds single-threaded without the GIL: build both at once

@@ -4,8 +4,8 @@ Prints cold start (imports, model load, first reconstruction) and warm per-image
 warm-up) with the per-stage split, for the default precision (bf16 with fp32 re-checks where bf16 is fast, see
 `aonet.extract.ModelField`) and plain fp32 (`--no-bf16`). Without --run the model has
 random weights with the decoder's output bias shifted so that about 30% of the box is occupied, so MISE refines
-a real surface; such a random field is nearly flat, so the bf16 re-check gives up and decodes in fp32 (pass
---run with a trained model for the numbers a user sees).
+a real surface; at ONet's initialisation every block's fc_1 is zero, so that decoder's bf16 and fp32 logits
+coincide and the re-check margin is its 1e-4 floor (pass --run with a trained model for the numbers a user sees).
 
     .venv/bin/python benchmarks/reconstruct_speed.py [--run RUN] [--preset onet] [--threads 2] [--reps 5] [--compile]
 """
