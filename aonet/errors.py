@@ -1,5 +1,45 @@
-"""User-facing errors: raised for bad input, printed by the CLI as one line without a traceback."""
+"""User-facing errors and the command line's exit codes.
+
+`AonetError` is raised for bad input and printed by the CLI as one line without a traceback. `Interrupted` is
+raised by long-running commands that stopped on a signal after saving their work; the CLI exits with its code.
+"""
+
+from __future__ import annotations
+
+EXIT_OK = 0
+"""Everything asked for was done."""
+EXIT_PARTIAL = 1
+"""The command finished, but some inputs failed (each named in its summary)."""
+EXIT_USAGE = 2
+"""Bad input or option: the message names the file or option and the problem; nothing was changed."""
+EXIT_OS = 3
+"""An operating-system error: disk full, read-only or unwritable path, a file where a folder is needed, a busy
+port. The message names the path or port."""
+EXIT_REQUEUE = 75
+"""Stopped by SIGUSR1 (e.g. SLURM's warning before a time limit) after saving a resumable checkpoint: requeue the
+job and run the same command with --resume (75 is EX_TEMPFAIL of sysexits.h)."""
+EXIT_SIGINT = 130
+"""Interrupted by SIGINT (Ctrl-C) after saving what can be resumed."""
+EXIT_SIGTERM = 143
+"""Stopped by SIGTERM (preemption, `timeout`, Kubernetes) after saving what can be resumed."""
+
+EXIT_CODES_HELP = f"""exit codes:
+  {EXIT_OK}    success
+  {EXIT_PARTIAL}    finished, but some inputs failed (named in the summary)
+  {EXIT_USAGE}    bad input or option (the message names it)
+  {EXIT_OS}    operating-system error: disk full, read-only or unwritable path, busy port (the message names it)
+  {EXIT_REQUEUE}   stopped by SIGUSR1 after saving a checkpoint: requeue and rerun with --resume
+  {EXIT_SIGINT}  interrupted by SIGINT after saving what can be resumed
+  {EXIT_SIGTERM}  stopped by SIGTERM after saving what can be resumed"""
 
 
 class AonetError(ValueError):
     """A problem with the user's input (a file, a flag, a tensor); the message says what and where."""
+
+
+class Interrupted(Exception):
+    """A command stopped on a signal after saving its work; `exit_code` is what the CLI returns."""
+
+    def __init__(self, message: str, exit_code: int = EXIT_SIGINT):
+        super().__init__(message)
+        self.exit_code = exit_code

@@ -13,8 +13,13 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from aonet.errors import EXIT_CODES_HELP
+
     parser = argparse.ArgumentParser(
-        prog="aonet", description="Attention-based Occupancy Networks: single-image 3D reconstruction."
+        prog="aonet",
+        description="Attention-based Occupancy Networks: single-image 3D reconstruction.",
+        epilog=EXIT_CODES_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="show full tracebacks on errors")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
@@ -33,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from aonet.errors import AonetError
+    from aonet.errors import EXIT_SIGINT, EXIT_USAGE, AonetError, Interrupted
     from aonet.log import setup_logging
 
     setup_logging()
@@ -48,10 +53,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.verbose:
             raise
         print(f"aonet: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except Interrupted as exc:
+        print(f"aonet: {exc}", file=sys.stderr)
+        return exc.exit_code
     except KeyboardInterrupt:
         print("aonet: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_SIGINT
 
 
 if __name__ == "__main__":
