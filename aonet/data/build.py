@@ -28,6 +28,7 @@ from PIL import Image
 
 from aonet.data.categories import NAMES, SYNSETS, resolve_category
 from aonet.data.render import IMAGE_DIR, Renderer, choy_cameras, input_frame_world_mat
+from aonet.data.splits import format_split_list
 from aonet.errors import AonetError
 from aonet.fileio import atomic_write_text
 from aonet.metrics import sample_surface
@@ -401,7 +402,7 @@ def _write_splits(out: Path, jobs: Sequence[_Job], seed: int, fractions: Sequenc
         folder.mkdir(parents=True, exist_ok=True)
         for split, ids in split_models(models, seed, fractions).items():
             done = [m for m in ids if (folder / m).is_dir()]
-            atomic_write_text(folder / f"{split}.lst", "".join(f"{m}\n" for m in done))
+            atomic_write_text(folder / f"{split}.lst", format_split_list(done))  # ONet-parsable: no final newline
 
 
 def parse_shard(text: str) -> tuple[int, int]:

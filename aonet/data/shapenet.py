@@ -19,6 +19,7 @@ from torch.utils.data import Dataset
 
 from aonet.data.categories import NAMES, SYNSETS, resolve_category
 from aonet.data.render import IMAGE_DIR, normalized_world_mat
+from aonet.data.splits import read_split_list
 from aonet.errors import AonetError
 from aonet.images import to_tensor
 
@@ -204,8 +205,7 @@ class ShapeNetDataset(Dataset):
                 raise FileNotFoundError(
                     f"{list_path}: missing split list for category {cat} ({self.category_names[cat]})"
                 )
-            ids = [line.strip() for line in list_path.read_text().splitlines()]
-            self.models += [(cat, m) for m in ids if m]
+            self.models += [(cat, m) for m in read_split_list(list_path)]
         if skip_bad:
             self._drop_incomplete()
 
