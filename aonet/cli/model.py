@@ -1,4 +1,5 @@
-"""`aonet info` (architecture and parameter counts) and `aonet convert-onet` (import ONet checkpoints)."""
+"""`aonet info` (architecture and parameter counts), `aonet convert-onet` / `aonet export-onet` (ONet checkpoints
+in and out)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("checkpoint", help="ONet checkpoint, e.g. onet_img2mesh_3-f786b04a.pt")
     p.add_argument("out_dir", help="run directory to write (model.safetensors + config.json)")
     p.set_defaults(func=run_convert)
+
+    p = subparsers.add_parser("export-onet", help="write a no-attention CBN run as an ONet checkpoint (.pt)")
+    p.add_argument("run", help="run folder (model.safetensors + config.json) or weights file")
+    p.add_argument("out", help="ONet checkpoint to write, e.g. out/img/aonet/model_best.pt")
+    p.set_defaults(func=run_export)
 
 
 def run_info(args: argparse.Namespace) -> int:
@@ -56,4 +62,15 @@ def run_convert(args: argparse.Namespace) -> int:
     model = convert_onet(args.checkpoint, args.out_dir)
     n = sum(p.numel() for p in model.parameters())
     print(f"converted {args.checkpoint} -> {args.out_dir} ({n:,} parameters)")
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from aonet.convert import export_onet
+
+    info = export_onet(args.run, args.out)
+    hidden = "" if info["hidden_size"] == 256 else f", model.decoder_kwargs.hidden_size: {info['hidden_size']}"
+    print(f"exported {args.run} -> {args.out} ({info['tensors']} tensors, {info['parameters']:,} parameters); "
+          f"ONet config: method onet, model.encoder resnet18, model.decoder cbatchnorm, "
+          f"model.c_dim {info['c_dim']}, model.z_dim 0{hidden}, data.img_size {info['img_size']}")
     return 0
