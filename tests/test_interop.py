@@ -5,6 +5,7 @@ strictly into an independent ONet model (tests/test_checkpoint.py's reference) a
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -113,10 +114,15 @@ def _random_run(tmp_path: Path, preset: str = "onet", overrides: tuple[str, ...]
     torch.manual_seed(0)
     cfg = apply_overrides(get_config(preset), list(overrides))
     model = aonet.build_model(cfg)
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     with torch.no_grad():
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.05)
-        model.train()(torch.rand(2, 256, 3) * 1.1 - 0.55, torch.rand(2, 3, 64, 64))  # BN running statistics
+        for m in norms:  # running statistics = those of one batch, so that eval-mode logits stay moderate
+            m.momentum = None
+        model.train()(torch.rand(2, 256, 3) * 1.1 - 0.55, torch.rand(2, 3, 64, 64))
+        for m in norms:
+            m.momentum = 0.1
     model.eval()
     run = tmp_path / "run"
     aonet.save_model(model, run, config=cfg)
@@ -142,9 +148,10 @@ def test_export_loads_strictly_into_onet_and_converts_back(tmp_path, capsys):
         getattr(model, mode)()
         with torch.no_grad():
             expected, got = ref(points, images), model(points, images)
-        relative = ((got - expected).abs().max() / expected.abs().max()).item()
-        print(f"{mode}: max |logit| {expected.abs().max().item():.3g}, relative difference {relative:.2e}")
-        assert expected.abs().max() > 1.0 and relative <= 1e-5, mode
+        scale = expected.abs().max().item()
+        relative = (got - expected).abs().max().item() / scale
+        print(f"{mode}: max |logit| {scale:.3g}, max difference / max |logit| {relative:.2e}", file=sys.__stderr__)
+        assert 1.0 < scale < 1e3 and relative <= 1e-5, mode
     # convert-onet of the export restores the weights bit for bit
     assert run_cli(["convert-onet", out, tmp_path / "back"], capsys).code == 0
     back = aonet.load_model(tmp_path / "back").state_dict()
