@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from collections.abc import Callable, Iterable
@@ -106,6 +107,103 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
+# --------------------------------------------------------------------------------------------- ranges
+
+
+@dataclass(frozen=True)
+class Range:
+    """The allowed values of one numeric config field (each item of a tuple field): lo..hi, either end open or
+    missing. `hi` may be a function of the field's section (a bound that depends on another field)."""
+
+    lo: float | None = None
+    hi: float | Callable[[Any], float | None] | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    why: str = ""
+
+    def upper(self, section: Any) -> float | None:
+        return self.hi(section) if callable(self.hi) else self.hi
+
+    def allows(self, value: float, section: Any) -> bool:
+        hi = self.upper(section)
+        if isinstance(value, float) and not math.isfinite(value):
+            return False
+        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
+            return False
+        return hi is None or (value < hi if self.hi_open else value <= hi)
+
+    def describe(self, section: Any) -> str:
+        lo, hi = self.lo, self.upper(section)
+        if lo is not None and hi is not None:
+            text = f"in {'(' if self.lo_open else '['}{lo:g}, {hi:g}{')' if self.hi_open else ']'}"
+        elif lo is not None:
+            text = f"{'>' if self.lo_open else '>='} {lo:g}"
+        else:
+            text = f"{'<' if self.hi_open else '<='} {hi:g}" if hi is not None else "finite"
+        return text + (f" ({self.why})" if self.why else "")
+
+
+def _query_channels(model: ModelConfig) -> float | None:
+    """attention_reduction k may not exceed the channels C of the first attended layer (C/k query channels)."""
+    if not model.attention_layers:
+        return None
+    return model.encoder_width << (min(model.attention_layers) - 1)
+
+
+RANGES: dict[str, Range] = {
+    "model.c_dim": Range(1, why="size of the image code; 0 would hide the image from the decoder"),
+    "model.hidden_size": Range(1, why="decoder width"),
+    "model.n_blocks": Range(1, why="conditional blocks, the decoder's only path to the image code"),
+    "model.attention_layers": Range(1, 4, why="ResNet layers"),
+    "model.attention_reduction": Range(1, _query_channels, why="query/key channels C/k must be at least 1"),
+    "model.encoder_width": Range(1, why="ResNet stem channels"),
+    "model.encoder_blocks": Range(1, why="BasicBlocks per ResNet layer"),
+    "data.img_size": Range(1, why="pixels"),
+    "data.n_points": Range(1, why="points per shape per step"),
+    "data.workers": Range(0, why="0 = load in the main process"),
+    "train.lr": Range(0, lo_open=True),
+    "train.weight_decay": Range(0),
+    "train.betas": Range(0, 1, hi_open=True, why="Adam's moment decay rates"),
+    "train.batch_size": Range(1),
+    "train.max_steps": Range(0),
+    "train.max_time": Range(0, why="seconds, 0 = no limit"),
+    "train.validate_every": Range(1, why="steps"),
+    "train.checkpoint_every": Range(1, why="steps"),
+    "train.log_every": Range(1, why="steps"),
+    "train.threshold": Range(0, 1, lo_open=True, hi_open=True, why="an occupancy probability"),
+    "train.val_batch_size": Range(1),
+    "train.val_points": Range(1),
+    "train.seed": Range(0),
+}
+"""One rule per numeric field ("section.field" -> Range), checked by `validate_config` whenever a config is built
+from presets, overridden or read from JSON. Every int/float field (and tuple of them) has an entry."""
+
+
+def validate_config(cfg: Config | ModelConfig | DataConfig | TrainConfig, where: str = "") -> None:
+    """Check every numeric field of a config (or of one section) against RANGES.
+
+    Raises:
+        AonetError: the first field out of range, named with its value and the allowed range.
+    """
+    if isinstance(cfg, Config):
+        for name in ("model", "data", "train"):
+            validate_config(getattr(cfg, name), where)
+        return
+    section = {ModelConfig: "model", DataConfig: "data", TrainConfig: "train"}[type(cfg)]
+    rules = [(f.name, RANGES[f"{section}.{f.name}"]) for f in dataclasses.fields(cfg) if f"{section}.{f.name}" in RANGES]
+    rules.sort(key=lambda item: callable(item[1].hi))  # bounds that depend on other fields after those fields
+    for name, rule in rules:
+        value = getattr(cfg, name)
+        for item in value if isinstance(value, tuple) else (value,):
+            if isinstance(item, bool) or not isinstance(item, (int, float)) or not rule.allows(item, cfg):
+                key = f"{where}.{section}.{name}" if where else f"{section}.{name}"
+                raise AonetError(f"{key} = {_show(value)}: must be {rule.describe(cfg)}")
+
+
+def _show(value: Any) -> str:
+    return ",".join(map(str, value)) if isinstance(value, tuple) else repr(value)
+
+
 # --------------------------------------------------------------------------------------------- presets
 
 
@@ -176,6 +274,7 @@ def get_config(name: str = "onet") -> Config:
             raise AonetError(f"unknown preset {part!r}; known presets: {', '.join(PRESETS)}")
         PRESETS[part](cfg)
     cfg.name = "+".join(parts)
+    validate_config(cfg)
     return cfg
 
 
@@ -256,14 +355,17 @@ def config_from_dict(data: dict[str, Any]) -> Config:
         raise AonetError("config: expected a JSON object")
     if "model" not in data and set(data) <= {f.name for f in dataclasses.fields(ModelConfig)}:
         data = {"model": data}
-    return _fill(Config, data, "config")
+    cfg = _fill(Config, data, "config")
+    validate_config(cfg, "config")
+    return cfg
 
 
 def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
     """Apply `section.field=value` strings in place (e.g. "train.lr=1e-3", "model.attention_layers=1,2").
 
     Raises:
-        AonetError: a malformed override, an unknown field, or a value of the wrong type.
+        AonetError: a malformed override, an unknown field, a value of the wrong type or out of its range
+            (`RANGES`).
     """
     hints_cache: dict[type, dict[str, Any]] = {}
     for item in overrides:
@@ -281,5 +383,6 @@ def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
                 f"override {item!r}: {section_name} has no field {field_name!r}; known: {', '.join(hints)}"
             )
         setattr(section, field_name, _coerce(raw.strip(), hints[field_name], key))
+    validate_config(cfg)
     return cfg
 

@@ -4,20 +4,28 @@ per-stage timing, an attention-map overlay, and the paper's pairwise user study 
 `build_demo(reconstructor, compare=None, ...)` returns a `gr.Blocks`; models are loaded by the caller, once.
 Nothing heavy happens at import (gradio is imported inside the functions). Requests go through Gradio's queue
 with a bounded concurrency; errors are shown in the page (and raised to API clients) and the app keeps serving.
+Disk use is bounded: each result's files are handed to Gradio's cache and only the newest `keep_results` are kept
+(`ResultFiles`); everything is removed at shutdown (`close_demo`, or when `launch(block=True)` returns).
 API endpoints (gradio_client): "/reconstruct" (image path -> viewer mesh, download, compare mesh, compare
 download, framed input, attention overlay, details markdown), "/next_pair", "/vote_left", "/vote_right".
 """
 
 from __future__ import annotations
 
+import atexit
+import collections
 import csv
+import errno
 import logging
 import os
 import random
+import shutil
+import socket
 import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -177,6 +185,96 @@ class VoteBook:
         return f"| model | votes | share |\n|---|---|---|\n{rows}\n\n{total} vote(s) in `{self.path}`"
 
 
+class ResultFiles:
+    """The files a demo writes for its visitors (meshes, framed inputs, overlays), with bounded disk use.
+
+    A result's files are written to `folder`, then handed to `publish` (Gradio's cache: the copy the browser
+    fetches) and the copy in `folder` is deleted at once. The published files of the newest `keep` results are
+    kept, and older ones are deleted once they are `keep_seconds` old: Gradio offers no server-side "response
+    delivered" hook (chained `.then` events are run by the browser, not by API clients), a client fetches a
+    result's files right after the response, and under load more than `keep` results can complete before a slow
+    client gets to fetch its own, hence the grace period. Disk use is bounded by keep + (results per second x
+    keep_seconds) results (~1.3 MB each for ONet-sized meshes). Pinned results (the user study's meshes, one per example and model,
+    reused by every session) are kept until `close`, which deletes every file and, if the folder was created here,
+    the folder. Thread-safe.
+    """
+
+    def __init__(self, folder: Path, keep: int, *, keep_seconds: float = 60.0, own_folder: bool):
+        if keep < 1 or keep_seconds < 0:
+            raise ValueError(f"need keep >= 1 and keep_seconds >= 0, got {keep}, {keep_seconds}")
+        self.folder, self.keep, self.keep_seconds, self.own_folder = Path(folder), keep, keep_seconds, own_folder
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.publish: Callable[[Path], Path] = lambda path: path
+        self._lock = threading.Lock()
+        self._results: collections.deque[tuple[float, list[Path]]] = collections.deque()  # (time, files), oldest 1st
+        self._pinned: list[Path] = []
+        self.closed = False
+
+    def path(self, tag: str, suffix: str) -> Path:
+        """A new unique file path in the folder."""
+        return self.folder / f"{uuid.uuid4().hex[:12]}-{tag}{suffix}"
+
+    def add(self, files: list[Path | None], *, pinned: bool = False) -> list[str | None]:
+        """Publish one result's files (None entries pass through); returns the paths to hand to Gradio."""
+        served: list[Path | None] = []
+        try:
+            for path in files:
+                served.append(None if path is None else self._publish_one(path))
+        except BaseException:
+            self._delete([*[p for p in files if p is not None], *[p for p in served if p is not None]])
+            raise
+        kept = [p for p in served if p is not None]
+        old: list[Path] = []
+        with self._lock:
+            if pinned:
+                self._pinned += kept
+            else:
+                now = time.monotonic()
+                self._results.append((now, kept))
+                while len(self._results) > self.keep and now - self._results[0][0] >= self.keep_seconds:
+                    old += self._results.popleft()[1]
+        self._delete(old)
+        return [None if p is None else str(p) for p in served]
+
+    def _publish_one(self, path: Path) -> Path:
+        published = Path(self.publish(path))
+        if published.resolve() != path.resolve():
+            path.unlink(missing_ok=True)
+        return published
+
+    def files(self) -> list[Path]:
+        """Every file held now (kept results and pinned ones)."""
+        with self._lock:
+            return [p for _, result in self._results for p in result] + list(self._pinned)
+
+    def close(self) -> None:
+        """Delete every file (and the folder, when it was created here). Idempotent."""
+        with self._lock:
+            held = [p for _, result in self._results for p in result] + self._pinned
+            self._results.clear()
+            self._pinned = []
+            self.closed = True
+        self._delete(held)
+        if self.own_folder:
+            shutil.rmtree(self.folder, ignore_errors=True)
+
+    def _delete(self, paths: list[Path]) -> None:
+        for path in paths:
+            try:
+                path.unlink(missing_ok=True)
+                if path.parent != self.folder and not any(path.parent.iterdir()):
+                    path.parent.rmdir()  # Gradio's cache keeps each file in a folder of its own
+            except OSError as exc:  # never fail a request over cleanup
+                log.debug("could not delete %s: %s", path, exc)
+
+
+def _save_png(array: np.ndarray, path: Path) -> Path:
+    from PIL import Image
+
+    Image.fromarray(array).save(path)
+    return path
+
+
 # ------------------------------------------------------------------------------------------------- the app
 
 
@@ -190,6 +288,9 @@ def build_demo(
     concurrency: int = 1,
     max_upload_mb: float = 20.0,
     work_dir: str | os.PathLike | None = None,
+    keep_results: int = 32,
+    keep_seconds: float = 60.0,
+    cache_max_age_s: int = 3600,
 ):
     """Build the Gradio app.
 
@@ -200,22 +301,54 @@ def build_demo(
         labels: display names of (reconstructor, compare); default "model A" / "model B".
         examples: a folder of images, a list of paths, or None to render synthetic examples.
         votes_path: CSV the user-study votes are appended to.
-        concurrency: reconstructions running at once (Gradio queue concurrency limit).
+        concurrency: reconstructions running at once (Gradio queue concurrency limit), >= 1.
         max_upload_mb: uploads larger than this are refused (also pass it to `launch`).
-        work_dir: where meshes for the viewer are written (default: a new temporary folder).
+        work_dir: where meshes for the viewer are written before Gradio serves them (default: a new temporary
+            folder, deleted at shutdown; a given folder is kept, only the files written there are deleted).
+        keep_results, keep_seconds: the newest `keep_results` results stay downloadable; older ones are deleted once
+            they are `keep_seconds` old (see ResultFiles).
+        cache_max_age_s: Gradio deletes the uploads and other files of its cache older than this (checked every
+            tenth of it) and all of them at shutdown.
 
     Returns:
-        gr.Blocks (not launched; see `launch`).
+        gr.Blocks (not launched; see `launch`; `close_demo` stops it and deletes its files).
     """
+    from aonet.errors import AonetError
+    from aonet.images import IMAGE_SUFFIXES
+
+    if concurrency < 1:
+        raise AonetError(f"concurrency must be at least 1, got {concurrency}")
+    if keep_results < 1:
+        raise AonetError(f"keep_results must be at least 1, got {keep_results}")
+    if examples is not None and not isinstance(examples, (list, tuple)):  # a bad folder fails before any is made
+        examples = sorted(p for p in Path(examples).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    work = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="aonet-demo-"))
+    results = ResultFiles(work, keep_results, keep_seconds=keep_seconds, own_folder=work_dir is None)
+    if work_dir is None:
+        atexit.register(results.close)  # if the process ends without close_demo
+    try:
+        demo = _build_app(reconstructor, compare=compare, labels=labels, examples=examples, votes_path=votes_path,
+                          concurrency=concurrency, max_upload_mb=max_upload_mb, work=work, results=results,
+                          cache_max_age_s=cache_max_age_s)
+    except BaseException:
+        results.close()
+        raise
+    demo.aonet_work_dir = work  # for tests and cleanup
+    demo.aonet_results = results
+    return demo
+
+
+def _build_app(reconstructor: Any, *, compare: Any | None, labels: tuple[str | None, str | None],
+               examples: list | None, votes_path: str | os.PathLike, concurrency: int, max_upload_mb: float,
+               work: Path, results: ResultFiles, cache_max_age_s: int):
+    """The body of `build_demo` (see there), once the arguments are checked and the work folder exists."""
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     import gradio as gr
 
     from aonet.errors import AonetError
-    from aonet.images import IMAGE_SUFFIXES, open_image
+    from aonet.images import open_image
     from aonet.reconstruct import export_mesh
 
-    work = Path(work_dir or tempfile.mkdtemp(prefix="aonet-demo-"))
-    work.mkdir(parents=True, exist_ok=True)
     label_a = labels[0] or "model A"
     label_b = (labels[1] or "model B") if compare is not None else None
     if label_a == label_b:
@@ -226,10 +359,8 @@ def build_demo(
         except Exception as exc:  # examples are a convenience; never block the demo
             log.warning("could not render example images: %s", exc)
             example_paths = []
-    elif isinstance(examples, (list, tuple)):
-        example_paths = [Path(p) for p in examples]
     else:
-        example_paths = sorted(p for p in Path(examples).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        example_paths = [Path(p) for p in examples]
     for rec in (reconstructor, compare):  # with --compile, compile now rather than on the first visitor's image
         if rec is not None and rec.extract.compile and example_paths:
             log.info("warming up (torch.compile) on %s", example_paths[0].name)
@@ -250,13 +381,17 @@ def build_demo(
             return gr.Error(message)
 
     def run_one(rec: Any, image: str, category: str | None, tag: str) -> tuple[Any, Path, Path]:
+        """Reconstruct and write the viewer (.glb) and download (.obj) meshes into the work folder."""
         with lock:
             result = rec.run(image, category=category, name=Path(image).name)
         if len(result.mesh.faces) == 0:
             raise AonetError(f"{tag}: the predicted mesh is empty at threshold {rec.threshold_for(result.route.model)}")
-        stem = f"{uuid.uuid4().hex[:8]}-{tag}"
-        view = export_mesh(result.mesh, work / f"{stem}.glb")
-        download = export_mesh(result.mesh, work / f"{stem}.obj")
+        view = export_mesh(result.mesh, results.path(tag, ".glb"))
+        try:
+            download = export_mesh(result.mesh, results.path(tag, ".obj"))
+        except BaseException:
+            view.unlink(missing_ok=True)
+            raise
         return result, view, download
 
     def reconstruct(image: str | None, category: str = "auto"):
@@ -264,30 +399,43 @@ def build_demo(
         attention overlay, details)."""
         if not image:
             raise user_error("Upload an image or pick an example first.")
+        written: list[Path] = []  # this request's files, deleted if it fails
         try:
             if os.path.getsize(image) > max_bytes:
                 raise AonetError(f"{Path(image).name}: larger than the {max_upload_mb:g} MB upload limit")
             cat = None if not category or category == "auto" else category.rsplit("(", 1)[-1].rstrip(")")
             result, view, download = run_one(reconstructor, image, cat, "a")
+            written += [view, download]
             text = [details_markdown(result, label_a, reconstructor)]
             model = reconstructor.models[result.route.model]
             overlay = attention_overlay(model, result.image)
             c_view = c_download = None
             if compare is not None:
                 c_result, c_view, c_download = run_one(compare, image, None, "b")
+                written += [c_view, c_download]
                 text.append(details_markdown(c_result, label_b, compare))
                 if overlay is None:
                     overlay = attention_overlay(next(iter(compare.models.values())), c_result.image)
             framed = (result.image.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+            framed_png = _save_png(framed, results.path("framed", ".png"))
+            written.append(framed_png)
+            overlay_png = None
             if overlay is None:
                 text.append("_No attention blocks in these models, so no attention map._")
-            return str(view), str(download), c_view and str(c_view), c_download and str(c_download), framed, \
-                overlay, "\n\n".join(text)
+            else:
+                overlay_png = _save_png(overlay, results.path("attention", ".png"))
+                written.append(overlay_png)
+            served = results.add([view, download, c_view, c_download, framed_png, overlay_png])
+            written = []
+            return (*served[:4], *served[4:], "\n\n".join(text))
         except (AonetError, FileNotFoundError) as exc:
             raise user_error(str(exc)) from None
         except Exception as exc:  # unexpected: log it, tell the user, keep serving
             log.exception("reconstruction failed")
             raise user_error(f"reconstruction failed: {type(exc).__name__}: {exc}") from None
+        finally:
+            for path in written:
+                path.unlink(missing_ok=True)
 
     def show_upload(image: str | None):
         """Uploaded file -> the upright image as decoded by aonet (or the reason it cannot be used)."""
@@ -310,8 +458,9 @@ def build_demo(
         key = (which, image)
         if key not in cache:
             rec = reconstructor if which == label_a else compare
-            _, view, _ = run_one(rec, image, None, "s")
-            cache[key] = str(view)
+            _, view, download = run_one(rec, image, None, "s")
+            download.unlink(missing_ok=True)
+            cache[key] = results.add([view], pinned=True)[0]
         return cache[key]
 
     def next_pair(state: dict | None):
@@ -359,7 +508,8 @@ def build_demo(
     def vote_right(state: dict | None):
         return vote("right", state)
 
-    with gr.Blocks(title="aonet: attention Occupancy Networks", analytics_enabled=False) as demo:
+    with gr.Blocks(title="aonet: attention Occupancy Networks", analytics_enabled=False,
+                   delete_cache=(max(1, cache_max_age_s // 10), cache_max_age_s)) as demo:
         gr.Markdown("## aonet — single-image 3D reconstruction (attention-based Occupancy Networks)\n"
                     "Upload a photo of one object (ideally on a plain background) or pick an example.")
         with gr.Tab("Reconstruct"):
@@ -409,15 +559,86 @@ def build_demo(
             for btn, fn in ((left_button, vote_left), (right_button, vote_right)):
                 btn.click(fn, inputs=[state], outputs=[*pair_outputs, tally], concurrency_id="reconstruct",
                           api_name=fn.__name__)
+    move = getattr(view_a, "move_resource_to_block_cache", None)  # Gradio's own copy step, done here so that the
+    if move is not None:                                            # work folder's copy can be deleted at once
+        results.publish = lambda path: Path(move(str(path)) or path)
     demo.queue(default_concurrency_limit=concurrency, max_size=64)
-    demo.aonet_work_dir = work  # for tests and cleanup
     return demo
+
+
+def close_demo(demo: Any) -> None:
+    """Stop a demo served with `launch(block=False)` and delete every file it wrote (see `ResultFiles`).
+
+    Gradio deletes the uploads and other files of its cache when its server shuts down."""
+    try:
+        demo.close()
+    finally:
+        results = getattr(demo, "aonet_results", None)
+        if results is not None:
+            results.close()
+
+
+def _check_port(host: str, port: int) -> None:
+    """Raise OSError naming host:port when this process could not listen there (busy, not an address here)."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as exc:
+        raise OSError(errno.EADDRNOTAVAIL, f"unknown host ({exc})", f"{host}:{port}") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server will: TIME_WAIT is no problem
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            raise OSError(exc.errno, exc.strerror, f"{host}:{port}") from None
 
 
 def launch(demo: Any, *, host: str = "127.0.0.1", port: int | None = 7860, share: bool = False,
            max_upload_mb: float = 20.0, block: bool = True) -> str:
-    """Serve a demo from `build_demo`; returns the local URL (when block=False, the server runs in a thread)."""
-    _, url, _ = demo.launch(server_name=host, server_port=port, share=share, max_file_size=f"{max_upload_mb:g}mb",
-                            show_error=True, prevent_thread_lock=not block, quiet=not block,
-                            allowed_paths=[str(getattr(demo, "aonet_work_dir", tempfile.gettempdir()))])
+    """Serve a demo from `build_demo`; returns the local URL (when block=False, the server runs in a thread).
+
+    With block=True it serves until Ctrl-C or SIGTERM, then deletes the demo's files. If the server cannot start
+    the demo's files are deleted too.
+
+    Raises:
+        OSError: the port is busy or the host is not an address of this machine (filename "host:port").
+    """
+    results = getattr(demo, "aonet_results", None)
+    try:
+        if port is not None:
+            _check_port(host, port)
+        try:
+            _, url, _ = demo.launch(server_name=host, server_port=port, share=share,
+                                    max_file_size=f"{max_upload_mb:g}mb", show_error=True,
+                                    prevent_thread_lock=True, quiet=not block,
+                                    allowed_paths=[str(getattr(demo, "aonet_work_dir", tempfile.gettempdir()))])
+        except OSError as exc:
+            if exc.errno is None:  # Gradio's "Cannot find empty port in range": someone took it meanwhile
+                raise OSError(errno.EADDRINUSE, "address already in use", f"{host}:{port}") from exc
+            raise
+    except BaseException:
+        if results is not None:
+            results.close()
+        raise
+    if block:
+        _serve_until_stopped(demo)
     return url
+
+
+def _serve_until_stopped(demo: Any) -> None:
+    """Block until Ctrl-C or SIGTERM, then stop the server and delete the demo's files."""
+    import signal
+
+    def stop(signum: int, _frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop) if threading.current_thread() is threading.main_thread() else None
+    try:
+        while demo.is_running:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        log.info("stopping the demo")
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+        close_demo(demo)

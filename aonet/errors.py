@@ -43,3 +43,36 @@ class Interrupted(Exception):
     def __init__(self, message: str, exit_code: int = EXIT_SIGINT):
         super().__init__(message)
         self.exit_code = exit_code
+
+
+_OS_CAUSES = {
+    "ENOSPC": "no space left on device (disk full)",
+    "EDQUOT": "disk quota exceeded",
+    "EROFS": "read-only file system",
+    "EACCES": "permission denied",
+    "EPERM": "operation not permitted",
+    "EEXIST": "already exists",
+    "ENOTDIR": "a part of the path is a file, not a folder",
+    "EISDIR": "is a folder, but a file is needed here",
+    "ENOENT": "no such file or directory",
+    "EADDRINUSE": "address already in use (another program serves this port; pick another with --port)",
+    "EADDRNOTAVAIL": "cannot listen on this address (not an address of this machine)",
+}
+
+
+def describe_os_error(exc: OSError) -> str:
+    """One line for an OSError: the path (or host:port) it concerns and the cause in words, e.g.
+    "out/meshes/a.obj: no space left on device (disk full)". Errors without a path keep their own message."""
+    import errno as errno_names
+    import os
+
+    name = errno_names.errorcode.get(exc.errno or -1, "")
+    if exc.filename is None:
+        return str(exc) if exc.errno is None or not exc.strerror else f"{_OS_CAUSES.get(name, exc.strerror)}"
+    cause = _OS_CAUSES.get(name, exc.strerror or str(exc))
+    if name == "EEXIST" and os.path.isfile(exc.filename):
+        cause = "already exists as a file, but a folder is needed here"
+    where = os.fsdecode(exc.filename) if isinstance(exc.filename, (str, bytes, os.PathLike)) else str(exc.filename)
+    if exc.filename2 is not None:
+        where += f" -> {os.fsdecode(exc.filename2)}"
+    return f"{where}: {cause}"

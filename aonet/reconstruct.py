@@ -391,6 +391,8 @@ class FileResult:
     output: Path | None = None
     result: Reconstruction | None = None
     error: str | None = None
+    os_errno: int | None = None
+    """errno when writing the output failed (disk full, read-only folder, ...); None otherwise."""
 
 
 def reconstruct_files(
@@ -404,7 +406,8 @@ def reconstruct_files(
     progress: bool = True,
     on_result: Callable[[FileResult], Any] | None = None,
 ) -> list[FileResult]:
-    """Reconstruct image files one by one into `out/<stem>.<file_type>`; a bad file never stops the batch.
+    """Reconstruct image files one by one into `out/<stem>.<file_type>`; a bad file, or an output that cannot be
+    written (disk full, read-only), never stops the batch.
 
     Args:
         rec: the Reconstructor; paths: image files (see `expand_inputs` for folders and globs).
@@ -440,6 +443,10 @@ def reconstruct_files(
                 save_image(outcome.result.image, out / f"{stem}_input.png")
         except (AonetError, FileNotFoundError) as exc:
             outcome.error = str(exc).removeprefix(f"{path}: ")  # messages start with the file name already
+        except OSError as exc:  # writing this output failed (disk full, read-only, ...): go on with the others
+            from aonet.errors import describe_os_error
+
+            outcome.error, outcome.os_errno = f"cannot write {describe_os_error(exc)}", exc.errno
         outcomes.append(outcome)
         if on_result is not None:
             on_result(outcome)

@@ -49,3 +49,52 @@ def test_json_round_trip():
     assert config_from_dict({}) == Config()
     with pytest.raises(AonetError, match="unknown field"):
         config_from_dict({"model": {"c_dimm": 3}})
+
+
+def test_every_numeric_field_has_a_range():
+    """One rule per numeric field in aonet.config.RANGES, so a new field cannot skip validation."""
+    import dataclasses
+    import typing
+
+    from aonet.config import PRESETS, RANGES, DataConfig, ModelConfig, TrainConfig
+
+    numeric = set()
+    for section, cls in (("model", ModelConfig), ("data", DataConfig), ("train", TrainConfig)):
+        for name, hint in typing.get_type_hints(cls).items():
+            args = typing.get_args(hint) if typing.get_origin(hint) is tuple else (hint,)
+            if any(a in (int, float) for a in args):
+                numeric.add(f"{section}.{name}")
+        assert {f.name for f in dataclasses.fields(cls)} >= {k.split(".")[1] for k in RANGES if k.startswith(section)}
+    assert numeric == set(RANGES)
+    for name in PRESETS:  # every preset satisfies them
+        get_config(name)
+
+
+def test_ranges_are_checked_on_build_override_and_json():
+    import math
+
+    from aonet.config import validate_config
+    from aonet.models import build_model
+
+    for override, match in [("model.c_dim=0", r"model.c_dim = 0: must be >= 1"),
+                            ("model.attention_reduction=0", r"model.attention_reduction = 0: must be in \[1, 8\]"),
+                            ("train.lr=-1", r"train.lr = -1.0: must be > 0"),
+                            ("train.threshold=1.0", r"train.threshold = 1.0: must be in \(0, 1\)"),
+                            ("model.encoder_blocks=2,2,0,2", r"model.encoder_blocks = 2,2,0,2: must be >= 1")]:
+        with pytest.raises(AonetError, match=match):
+            apply_overrides(get_config("tiny+attn12"), [override])
+    # C/k query channels after the first attended layer: encoder_width 8 -> layer 3 has 32 channels
+    assert apply_overrides(get_config("tiny+attn34"), ["model.attention_reduction=32"]).model.attention_reduction == 32
+    with pytest.raises(AonetError, match=r"attention_reduction = 33: must be in \[1, 32\]"):
+        apply_overrides(get_config("tiny+attn34"), ["model.attention_reduction=33"])
+    with pytest.raises(AonetError, match=r"config.model.n_blocks = 0"):
+        config_from_dict({"model": {"n_blocks": 0}})
+    with pytest.raises(AonetError, match=r"config.train.betas = 0.9,1.0: must be in \[0, 1\)"):
+        config_from_dict({"train": {"betas": [0.9, 1.0]}})
+    cfg = get_config("tiny")
+    cfg.model.hidden_size = 0  # set in Python: caught when the model is built
+    with pytest.raises(AonetError, match="model.hidden_size = 0"):
+        build_model(cfg)
+    cfg.model.hidden_size, cfg.train.lr = 32, math.nan
+    with pytest.raises(AonetError, match="train.lr = nan"):
+        validate_config(cfg)

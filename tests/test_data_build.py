@@ -210,7 +210,7 @@ def test_cli_build_data(tmp_path, capsys, meshes):
                 "--no-progress",
             ]
         )
-        == 0
+        == 1  # EXIT_PARTIAL: some meshes failed
     )
     assert "FAILED" in capsys.readouterr().out
     assert main(["build-data", "--synthetic", "--out", str(out), "--shard", "2/2"]) == 2

@@ -217,3 +217,90 @@ def test_browser_screenshot(runs, tmp_path):
     page = json.loads(proc.stdout.strip().splitlines()[-1])
     assert page["canvases"] >= 2 and "no attention" in page["text"] and "faces" in page["text"]
     assert os.path.getsize(shot) > 10_000
+
+
+def _bytes_and_files(*folders: Path) -> tuple[int, list[Path]]:
+    files = [p for folder in folders if folder.exists() for p in folder.rglob("*") if p.is_file()]
+    return sum(p.stat().st_size for p in files), files
+
+
+def _rss_bytes() -> int | None:
+    """Resident set size of this process (Linux), or None."""
+    try:
+        for line in open("/proc/self/status"):
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+@pytest.mark.parametrize("waves, keep, keep_seconds", [
+    pytest.param((4, 8, 16, 16, 16), 6, 5.0, marks=pytest.mark.slow, id="60-requests"),  # 25-45 s on 2 cores
+    pytest.param((4, 4, 4, 4, 4), 2, 1.0, id="20-requests"),
+])
+def test_waves_of_requests_keep_disk_and_memory_bounded(runs, tmp_path, monkeypatch, waves, keep, keep_seconds):
+    """Requests in concurrent waves (a quarter of them bad uploads) against concurrency 4: each response's files
+    leave the work folder at once; Gradio's cache holds the newest `keep` results plus those younger than
+    `keep_seconds` (and the uploads), however many came before; memory does not grow with the requests; at
+    shutdown the work folder and every cached file are gone."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from gradio_client import Client, handle_file
+
+    from aonet.demo import close_demo
+
+    cache = tmp_path / "gradio-cache"
+    monkeypatch.setenv("GRADIO_TEMP_DIR", str(cache))  # Gradio's cache for this app only, so it can be measured
+    good = []
+    for i, colour in enumerate(((200, 30, 30), (30, 30, 200), (30, 160, 30))):
+        good.append(tmp_path / f"photo{i}.png")
+        Image.fromarray(photo(colour)).save(good[-1])
+    (tmp_path / "bad.png").write_bytes(b"definitely not a png")
+    rec = Reconstructor.from_run(runs["plain"], device="cpu", extract=FAST)
+    demo = build_demo(rec, examples=good[:1], votes_path=tmp_path / "votes.csv", concurrency=4, keep_results=keep,
+                      keep_seconds=keep_seconds)
+    work = demo.aonet_work_dir
+    assert work.name.startswith("aonet-demo-")  # a folder of its own, deleted at shutdown
+    url = launch(demo, host="127.0.0.1", port=free_port(), block=False)
+    client = Client(url, verbose=False, download_files=str(tmp_path / "client"))
+
+    def request(i: int) -> bool:
+        if i % 4 == 3:
+            with pytest.raises(Exception, match=r"bad\.png: not an image"):
+                client.predict(handle_file(str(tmp_path / "bad.png")), "auto", api_name="/reconstruct")
+            return False
+        view, download, *_ = client.predict(handle_file(str(good[i % 3])), "auto", api_name="/reconstruct")
+        assert len(trimesh.load(view, force="mesh").faces) > 0 and Path(download).stat().st_size > 0
+        return True
+
+    done, disk, counts, rss = [], [], [], []
+    try:
+        start = 0
+        for wave in waves:
+            with ThreadPoolExecutor(wave) as pool:
+                done += list(pool.map(request, range(start, start + wave)))
+            start += wave
+            assert not [p for p in work.rglob("*") if p.is_file()], "a response's files stayed in the work folder"
+            size, files = _bytes_and_files(cache, work)
+            results = [p for p in files if p.suffix in (".glb", ".obj") or p.name.split("-")[-1] in
+                       ("framed.png", "attention.png")]
+            disk.append(size)
+            counts.append(len(results))
+            rss.append(_rss_bytes())
+    finally:
+        close_demo(demo)
+    print(f"result files after each wave: {counts}; bytes: {disk}; RSS: {rss}")
+    assert len(done) == sum(waves) and sum(done) == 3 * sum(waves) // 4
+    assert counts[0] == 3 * 3, counts  # glb + obj + framed image per result
+    most_per_wave = 3 * max(waves) // 4
+    assert all(n <= 3 * (keep + most_per_wave) for n in counts), counts  # not all results so far: 3 * sum(done)
+    if len(waves) == 5 and waves[-1] == waves[-3]:
+        assert disk[-1] <= 1.25 * disk[-3], disk  # two more waves of results add nothing
+    if rss[1] is not None:
+        assert rss[-1] - rss[1] < 150e6, rss
+    assert not work.exists()
+    left = [p for p in cache.rglob("*") if p.is_file()]
+    assert not [p for p in left if p.stat().st_size], f"Gradio's cache kept files after shutdown: {left}"
+    # Gradio itself leaves one empty temporary file per upload (its multipart parser's, 0 bytes)
+    assert len(left) <= sum(waves)

@@ -13,6 +13,7 @@ import sys
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from aonet.cli.args import positive_int
     from aonet.errors import EXIT_CODES_HELP
 
     parser = argparse.ArgumentParser(
@@ -28,7 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
         if hasattr(module, "register"):
             module.register(subparsers)
     for command in subparsers.choices.values():  # options every command takes
-        command.add_argument("--threads", type=int, help="torch CPU threads per process (default: torch's choice)")
+        command.add_argument("--threads", type=positive_int,
+                             help="torch CPU threads per process (default: torch's choice)")
     return parser
 
 
@@ -38,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from aonet.errors import EXIT_SIGINT, EXIT_USAGE, AonetError, Interrupted
+    from aonet.errors import EXIT_OS, EXIT_SIGINT, EXIT_USAGE, AonetError, Interrupted, describe_os_error
     from aonet.log import setup_logging
 
     setup_logging()
@@ -49,11 +51,16 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except (AonetError, FileNotFoundError) as exc:
+    except (AonetError, FileNotFoundError) as exc:  # bad input; a missing input file is one too
         if args.verbose:
             raise
-        print(f"aonet: error: {exc}", file=sys.stderr)
+        print(f"aonet: error: {describe_os_error(exc) if isinstance(exc, OSError) else exc}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as exc:  # disk full, read-only, permissions, a file where a folder is needed, a busy port
+        if args.verbose:
+            raise
+        print(f"aonet: error: {describe_os_error(exc)}", file=sys.stderr)
+        return EXIT_OS
     except Interrupted as exc:
         print(f"aonet: {exc}", file=sys.stderr)
         return exc.exit_code

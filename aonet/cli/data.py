@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from aonet.cli.args import comma_list, non_negative_int, positive_int
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -22,10 +24,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src.add_argument("--synthetic", action="store_true", help="build the procedural 13-category set")
     p.add_argument("--out", required=True, metavar="ROOT", help="dataset root to write")
     p.add_argument(
-        "--categories", default=None, help="synthetic: comma-separated names or synset ids (default: all 13)"
+        "--categories", type=comma_list, default=None, help="synthetic: comma-separated names or synset ids (default: all 13)"
     )
     p.add_argument(
-        "--shapes-per-category", type=int, default=50, metavar="N", help="synthetic: shapes per category"
+        "--shapes-per-category", type=positive_int, default=50, metavar="N", help="synthetic: shapes per category"
     )
     p.add_argument(
         "--category", default=None, help="meshes: category of loose mesh files / unlabelled list lines"
@@ -33,18 +35,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--up", choices=("y", "z"), default="y", help="meshes: up axis of the input (z is rotated to y)"
     )
-    p.add_argument("--views", type=int, default=24, help="rendered views per shape (default 24)")
-    p.add_argument("--img-size", type=int, default=137, help="image size in pixels (default 137)")
-    p.add_argument("--points", type=int, default=100_000, help="occupancy points per shape (default 100000)")
+    p.add_argument("--views", type=non_negative_int, default=24, help="rendered views per shape (default 24)")
+    p.add_argument("--img-size", type=positive_int, default=137, help="image size in pixels (default 137)")
+    p.add_argument("--points", type=positive_int, default=100_000, help="occupancy points per shape (default 100000)")
     p.add_argument(
-        "--surface-points", type=int, default=100_000, help="surface samples per shape (default 100000)"
+        "--surface-points", type=positive_int, default=100_000, help="surface samples per shape (default 100000)"
     )
-    p.add_argument("--supersample", type=int, default=2, help="rays per pixel along each axis (default 2)")
+    p.add_argument("--supersample", type=positive_int, default=2, help="rays per pixel along each axis (default 2)")
     p.add_argument(
-        "--seed", type=int, default=0, help="seed of sampling, cameras, splits and synthetic shapes"
+        "--seed", type=non_negative_int, default=0, help="seed of sampling, cameras, splits and synthetic shapes"
     )
     p.add_argument("--split", default="0.7,0.1,0.2", help="train,val,test fractions (default 0.7,0.1,0.2)")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
     p.add_argument("--shard", default="0/1", metavar="I/N", help="build only shard I of N (e.g. 0/4)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_build_data)
@@ -52,7 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_build_data(args: argparse.Namespace) -> int:
     from aonet.data.build import build_dataset, build_synthetic, parse_shard
-    from aonet.errors import AonetError
+    from aonet.errors import EXIT_OK, EXIT_PARTIAL, AonetError
 
     shard = parse_shard(args.shard)
     try:
@@ -77,4 +79,4 @@ def run_build_data(args: argparse.Namespace) -> int:
     else:
         summary = build_dataset(args.meshes, args.out, category=args.category, up=args.up, **common)
     print(summary.report())
-    return 1 if summary.failed and not summary.built and not summary.skipped else 0
+    return EXIT_PARTIAL if summary.failed else EXIT_OK  # the summary above names every failed shape

@@ -5,6 +5,21 @@ from __future__ import annotations
 import argparse
 import sys
 
+from aonet.cli.args import (
+    check_lattice,
+    comma_list,
+    dense_cells,
+    foreground_ratio,
+    int_list,
+    non_negative_int,
+    port,
+    positive_float,
+    positive_int,
+    probability,
+    resolution0,
+    upsampling_steps,
+)
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("reconstruct", help="reconstruct meshes from images (files, folders or globs)")
@@ -20,29 +35,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("train-router", help="train the ensemble's category router (image classifier)")
     p.add_argument("--data", required=True, help="dataset root in ONet's layout")
     p.add_argument("--out", required=True, help="router folder to write")
-    p.add_argument("--categories", help="comma-separated names or synsets (default: all in the dataset)")
+    p.add_argument("--categories", type=comma_list, help="comma-separated names or synsets (default: all in the dataset)")
     p.add_argument("--init-run", help="start from this reconstruction run's encoder (trains a linear head on it)")
     p.add_argument("--finetune", action="store_true", help="with --init-run: train the whole network, not just the head")
-    p.add_argument("--width", type=int, default=16, help="from scratch: ResNet layer1 channels (64 = ResNet-18)")
-    p.add_argument("--blocks", default="1,1,1,1", help="from scratch: blocks per ResNet layer (2,2,2,2 = ResNet-18)")
-    p.add_argument("--img-size", type=int, default=64, help="from scratch: input size in pixels")
-    p.add_argument("--steps", type=int, default=500)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--width", type=positive_int, default=16, help="from scratch: ResNet layer1 channels (64 = ResNet-18)")
+    p.add_argument("--blocks", type=int_list(4, lo=1), default=(1, 1, 1, 1),
+                   help="from scratch: blocks per ResNet layer (2,2,2,2 = ResNet-18)")
+    p.add_argument("--img-size", type=positive_int, default=64, help="from scratch: input size in pixels")
+    p.add_argument("--steps", type=positive_int, default=500)
+    p.add_argument("--batch-size", type=positive_int, default=32)
+    p.add_argument("--lr", type=positive_float, default=1e-3)
     p.add_argument("--device", default="auto", help="auto (cuda > mps > cpu) or a torch device")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader worker processes")
     p.set_defaults(func=run_train_router)
 
     p = subparsers.add_parser("demo", help="serve the Gradio demo (photo -> mesh, comparison, user study)")
     _add_model_args(p, required=True)
     p.add_argument("--compare", help="a second run shown side by side (e.g. --run no-attention --compare attention)")
     p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: local only)")
-    p.add_argument("--port", type=int, default=7860)
+    p.add_argument("--port", type=port, default=7860)
     p.add_argument("--examples", help="folder of example images (default: generated ones)")
     p.add_argument("--votes", default="votes.csv", help="CSV file the user-study votes are appended to")
-    p.add_argument("--concurrency", type=int, default=1, help="reconstructions running at once")
-    p.add_argument("--max-upload-mb", type=float, default=20.0)
+    p.add_argument("--concurrency", type=positive_int, default=1, help="reconstructions running at once")
+    p.add_argument("--max-upload-mb", type=positive_float, default=20.0)
+    p.add_argument("--keep-results", type=positive_int, default=32,
+                   help="results kept downloadable (~1.3 MB each); older ones are deleted, all at shutdown")
     p.add_argument("--share", action="store_true", help="ask Gradio for a public share link (needs internet)")
     _add_extract_args(p)
     p.set_defaults(func=run_demo)
@@ -56,19 +74,19 @@ def _add_model_args(p: argparse.ArgumentParser, required: bool) -> None:
 
 
 def _add_extract_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--resolution0", type=int, default=32, help="MISE coarse resolution")
-    p.add_argument("--upsampling-steps", type=int, default=2, help="MISE subdivision levels")
-    p.add_argument("--dense", type=int, help="evaluate a dense grid of this many cells instead of MISE (e.g. 256)")
-    p.add_argument("--threshold", type=float, default=None,
+    p.add_argument("--resolution0", type=resolution0, default=32, help="MISE coarse resolution")
+    p.add_argument("--upsampling-steps", type=upsampling_steps, default=2, help="MISE subdivision levels")
+    p.add_argument("--dense", type=dense_cells, help="evaluate a dense grid of this many cells instead of MISE (e.g. 256)")
+    p.add_argument("--threshold", type=probability, default=None,
                    help="occupancy probability of the surface (default: the run's train.threshold, 0.2)")
-    p.add_argument("--simplify", type=int, help="decimate meshes to about this many faces")
+    p.add_argument("--simplify", type=positive_int, help="decimate meshes to about this many faces")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
                    help="bfloat16 decoder matmuls, near-surface points re-checked in fp32 (default: on where bf16 is "
                         "fast: AMX CPUs, CUDA GPUs; --no-bf16: plain fp32)")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the decoder: ~1.3x faster bf16 decoding after a 5-10 s first image (needs a C++ "
                         "compiler; falls back to eager with a warning)")
-    p.add_argument("--foreground-ratio", type=float, default=None,
+    p.add_argument("--foreground-ratio", type=foreground_ratio, default=None,
                    help="object's longest side over the image side after recentring (default 0.8; 0 = keep framing)")
     p.add_argument("--background", default="auto", choices=("auto", "remove", "keep"),
                    help="auto: alpha / plain-background detection; remove: rembg (optional, local model); "
@@ -81,6 +99,7 @@ def _options(args: argparse.Namespace) -> dict:
     from aonet.images import DEFAULT_FOREGROUND_RATIO
     from aonet.reconstruct import ImageOptions
 
+    check_lattice(args.resolution0, args.upsampling_steps)
     ratio = args.foreground_ratio
     ratio = DEFAULT_FOREGROUND_RATIO if ratio is None else (None if ratio == 0 else ratio)
     return {
@@ -103,7 +122,7 @@ def load_reconstructor(args: argparse.Namespace):
 def run_reconstruct(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from aonet.errors import AonetError
+    from aonet.errors import EXIT_OK, EXIT_PARTIAL, AonetError
     from aonet.reconstruct import FileResult, expand_inputs, reconstruct_files
 
     if args.threshold is not None and not 0.0 < args.threshold < 1.0:
@@ -131,8 +150,14 @@ def run_reconstruct(args: argparse.Namespace) -> int:
         print(f"{len(failures)} failed:", file=sys.stderr)
         for name, reason in failures:
             print(f"  {name}: {reason}", file=sys.stderr)
-        return 1
-    return 0
+        errnos = {o.os_errno for o in outcomes}
+        if outcomes and len(errnos) == 1 and None not in errnos:  # every output failed to write, alike: say so
+            import os
+
+            errno = errnos.pop()
+            raise OSError(errno, os.strerror(errno), args.out)
+        return EXIT_PARTIAL
+    return EXIT_OK
 
 
 def run_train_router(args: argparse.Namespace) -> int:
@@ -142,7 +167,7 @@ def run_train_router(args: argparse.Namespace) -> int:
     from aonet.router import train_router
 
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 8)))
-    blocks = tuple(int(b) for b in args.blocks.split(","))
+    blocks = args.blocks
     cats = [c.strip() for c in args.categories.split(",")] if args.categories else None
     report = train_router(
         args.data, args.out, categories=cats, init_run=args.init_run, freeze=not args.finetune if args.init_run else False,
@@ -163,7 +188,7 @@ def run_demo(args: argparse.Namespace) -> int:
     main = load_reconstructor(args)
     compare = Reconstructor.from_run(args.compare, device=args.device, **_options(args)) if args.compare else None
     demo = build_demo(main, compare=compare, examples=args.examples, votes_path=args.votes,
-                      concurrency=args.concurrency, max_upload_mb=args.max_upload_mb,
+                      concurrency=args.concurrency, max_upload_mb=args.max_upload_mb, keep_results=args.keep_results,
                       labels=(args.run or args.ensemble, args.compare))
     launch(demo, host=args.host, port=args.port, share=args.share, max_upload_mb=args.max_upload_mb)
     return 0

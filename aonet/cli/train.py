@@ -5,6 +5,16 @@ from __future__ import annotations
 
 import argparse
 
+from aonet.cli.args import (
+    check_lattice,
+    comma_list,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    resolution0,
+    upsampling_steps,
+)
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -18,8 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", help="dataset root (sets data.root)")
     p.add_argument("--out", required=True, help="run directory to write")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.safetensors")
-    p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps in total")
-    p.add_argument("--max-time", type=float, help="stop after this many seconds of this invocation")
+    p.add_argument("--max-steps", type=non_negative_int, help="stop after this many optimizer steps in total")
+    p.add_argument("--max-time", type=positive_float, help="stop after this many seconds of this invocation")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides, e.g. train.lr=1e-3 train.amp=bf16 data.workers=2")
     p.add_argument("--device", help="auto (cuda > mps > cpu), cpu, cuda, cuda:1, mps (sets train.device)")
@@ -63,16 +73,16 @@ def register_experiment(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", required=True, help="dataset root (train/val/test lists)")
     p.add_argument("--out", required=True, help="experiment folder (resumable)")
-    p.add_argument("--categories", help="comma-separated names or synsets (default: all in the dataset)")
-    p.add_argument("--variants", default="none,attn12,attn34", help="variants the ensemble chooses from")
+    p.add_argument("--categories", type=comma_list, help="comma-separated names or synsets (default: all in the dataset)")
+    p.add_argument("--variants", type=comma_list, default="none,attn12,attn34", help="variants the ensemble chooses from")
     p.add_argument("--extra-variants", default="", help="per-category ablations, e.g. attn1234,adain")
     p.add_argument("--all-class", action="store_true", help="also one all-class model per variant")
     p.add_argument("--preset", default="onet", help="training preset: onet, paper, tiny, ...")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for every run")
-    p.add_argument("--max-steps", type=int, help="train.max_steps of every run")
-    p.add_argument("--limit", type=int, help="test shapes per category")
-    p.add_argument("--resolution0", type=int, default=32, help="mesh extraction base resolution")
-    p.add_argument("--upsampling-steps", type=int, default=2, help="MISE upsampling steps")
+    p.add_argument("--max-steps", type=positive_int, help="train.max_steps of every run")
+    p.add_argument("--limit", type=positive_int, help="test shapes per category")
+    p.add_argument("--resolution0", type=resolution0, default=32, help="mesh extraction base resolution")
+    p.add_argument("--upsampling-steps", type=upsampling_steps, default=2, help="MISE upsampling steps")
     p.add_argument("--router", help="trained router run to put in the ensemble manifest")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_experiment_cmd)
@@ -82,6 +92,7 @@ def run_experiment_cmd(args: argparse.Namespace) -> int:
     from aonet.experiment import run_experiment
     from aonet.extract import ExtractOptions
 
+    check_lattice(args.resolution0, args.upsampling_steps)
     split = lambda s: [x.strip() for x in (s or "").split(",") if x.strip()]  # noqa: E731
     result = run_experiment(
         args.data, args.out, categories=split(args.categories) or None, variants=split(args.variants),
@@ -103,7 +114,7 @@ def register_quickstart(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="quickstart", help="output folder (default: ./quickstart)")
     p.add_argument("--fast", action="store_true", help="a seconds-long smoke run (meaningless numbers)")
-    p.add_argument("--train-seconds", type=float, help="time limit per model (default 240)")
+    p.add_argument("--train-seconds", type=positive_float, help="time limit per model (default 240)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_quickstart_cmd)
 

@@ -80,7 +80,7 @@ class OccupancyNetwork(nn.Module):
 def build_model(preset_or_config: str | ModelConfig | object = "onet") -> OccupancyNetwork:
     """Build an OccupancyNetwork from a preset name ("onet", "attn12", "tiny+attn34", ...), a ModelConfig, or
     a full Config. Weights are randomly initialised, except the backbone when `pretrained` is set."""
-    from aonet.config import Config, get_config
+    from aonet.config import Config, get_config, validate_config
 
     if isinstance(preset_or_config, str):
         cfg = get_config(preset_or_config).model
@@ -90,6 +90,7 @@ def build_model(preset_or_config: str | ModelConfig | object = "onet") -> Occupa
         cfg = preset_or_config
     else:
         raise AonetError(f"build_model: expected a preset name or a config, got {type(preset_or_config).__name__}")
+    validate_config(cfg)
     encoder = ResNetEncoder(
         c_dim=cfg.c_dim,
         attention_layers=cfg.attention_layers,
