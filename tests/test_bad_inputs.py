@@ -423,14 +423,13 @@ def test_demo_busy_port_and_failed_starts_leave_nothing(world, tmp_path, capsys)
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        result = run_cli(["demo", *fill(RUN, world, tmp_path), "--examples", world["images"], "--port", port,
+        result = run_cli(["demo", "--run", world["run"], "--examples", world["images"], "--port", port,
                           "--votes", tmp_path / "votes.csv", *FAST], capsys)
         line = assert_clean_failure(result, EXIT_OS, f"127.0.0.1:{port}")
         assert "address already in use" in line
-    for argv, code in ((["--examples", tmp_path / "nowhere"], EXIT_USAGE), (["--run", tmp_path / "nowhere"], 2)):
-        result = run_cli(["demo", *fill(RUN, world, tmp_path)[: 2 if argv[0] != "--run" else 0], *argv,
-                          "--port", port, *FAST], capsys)
-        assert_clean_failure(result, code, "nowhere")
+    for argv in (["--run", world["run"], "--examples", tmp_path / "nowhere"], ["--run", tmp_path / "nowhere"]):
+        result = run_cli(["demo", *argv, "--port", port, *FAST], capsys)
+        assert_clean_failure(result, EXIT_USAGE, "nowhere")
     assert _demo_folders() == before
     assert not (tmp_path / "votes.csv").exists()
 
