@@ -5,7 +5,8 @@ per-stage timing, an attention-map overlay, and the paper's pairwise user study 
 Nothing heavy happens at import (gradio is imported inside the functions). Requests go through Gradio's queue
 with a bounded concurrency; errors are shown in the page (and raised to API clients) and the app keeps serving.
 Disk use is bounded: each result's files are handed to Gradio's cache and only the newest `keep_results` are kept
-(`ResultFiles`); everything is removed at shutdown (`close_demo`, or when `launch(block=True)` returns).
+(after a grace period, `ResultFiles`); everything is removed at shutdown (`close_demo`, or when
+`launch(block=True)` returns) and when the server fails to start.
 API endpoints (gradio_client): "/reconstruct" (image path -> viewer mesh, download, compare mesh, compare
 download, framed input, attention overlay, details markdown), "/next_pair", "/vote_left", "/vote_right".
 """
@@ -194,9 +195,9 @@ class ResultFiles:
     delivered" hook (chained `.then` events are run by the browser, not by API clients), a client fetches a
     result's files right after the response, and under load more than `keep` results can complete before a slow
     client gets to fetch its own, hence the grace period. Disk use is bounded by keep + (results per second x
-    keep_seconds) results (~1.3 MB each for ONet-sized meshes). Pinned results (the user study's meshes, one per example and model,
-    reused by every session) are kept until `close`, which deletes every file and, if the folder was created here,
-    the folder. Thread-safe.
+    keep_seconds) results (~1.3 MB each for ONet-sized meshes). Pinned results (the user study's meshes, one per
+    example and model, reused by every session) are kept until `close`, which deletes every file, the empty
+    folders Gradio's cache kept them in and, if the folder was created here, the folder. Thread-safe.
     """
 
     def __init__(self, folder: Path, keep: int, *, keep_seconds: float = 60.0, own_folder: bool):
@@ -208,7 +209,6 @@ class ResultFiles:
         self._lock = threading.Lock()
         self._results: collections.deque[tuple[float, list[Path]]] = collections.deque()  # (time, files), oldest 1st
         self._pinned: list[Path] = []
-        self.closed = False
 
     def path(self, tag: str, suffix: str) -> Path:
         """A new unique file path in the folder."""
@@ -242,28 +242,24 @@ class ResultFiles:
             path.unlink(missing_ok=True)
         return published
 
-    def files(self) -> list[Path]:
-        """Every file held now (kept results and pinned ones)."""
-        with self._lock:
-            return [p for _, result in self._results for p in result] + list(self._pinned)
-
     def close(self) -> None:
         """Delete every file (and the folder, when it was created here). Idempotent."""
         with self._lock:
             held = [p for _, result in self._results for p in result] + self._pinned
             self._results.clear()
             self._pinned = []
-            self.closed = True
-        self._delete(held)
+        self._delete(held, prune=True)
         if self.own_folder:
             shutil.rmtree(self.folder, ignore_errors=True)
 
-    def _delete(self, paths: list[Path]) -> None:
+    def _delete(self, paths: list[Path], prune: bool = False) -> None:
+        """Delete files; with prune (at shutdown only: while serving, Gradio may be writing into the same folder
+        of its cache, named by content) also their folders in Gradio's cache once empty."""
         for path in paths:
             try:
                 path.unlink(missing_ok=True)
-                if path.parent != self.folder and not any(path.parent.iterdir()):
-                    path.parent.rmdir()  # Gradio's cache keeps each file in a folder of its own
+                if prune and path.parent != self.folder and not any(path.parent.iterdir()):
+                    path.parent.rmdir()
             except OSError as exc:  # never fail a request over cleanup
                 log.debug("could not delete %s: %s", path, exc)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import errno
 import os
 import socket
+import sys
 import tempfile
 from pathlib import Path
 
@@ -412,13 +413,15 @@ def test_usage_errors_name_the_input(argv, name, world, tmp_path, capsys):
 # ------------------------------------------------------------------------------------------- the demo's start
 
 
-def _demo_folders() -> set[str]:
-    return {p.name for p in Path(tempfile.gettempdir()).glob("aonet-demo-*")}
+def _demo_folders(tmp: Path) -> set[str]:
+    return {p.name for p in tmp.glob("aonet-demo-*")}
 
 
-def test_demo_busy_port_and_failed_starts_leave_nothing(world, tmp_path, capsys):
+def test_demo_busy_port_and_failed_starts_leave_nothing(world, tmp_path, capsys, monkeypatch):
     """A busy port is named (EXIT_OS); neither it nor a bad --examples folder or --run leaves a folder behind."""
-    before = _demo_folders()
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))  # where the demo makes its folder, watched here alone
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
@@ -430,6 +433,41 @@ def test_demo_busy_port_and_failed_starts_leave_nothing(world, tmp_path, capsys)
     for argv in (["--run", world["run"], "--examples", tmp_path / "nowhere"], ["--run", tmp_path / "nowhere"]):
         result = run_cli(["demo", *argv, "--port", port, *FAST], capsys)
         assert_clean_failure(result, EXIT_USAGE, "nowhere")
-    assert _demo_folders() == before
+    assert _demo_folders(tmp) == set()
     assert not (tmp_path / "votes.csv").exists()
 
+
+
+@pytest.mark.slow
+def test_demo_removes_its_folder_on_sigterm(world, tmp_path):
+    """`aonet demo` as a user runs it: its temporary folder exists while it serves and is gone after SIGTERM."""
+    import signal
+    import subprocess
+    import time
+    import urllib.request
+
+    from badinput import REPO
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", "TMPDIR": str(tmp)}
+    proc = subprocess.Popen([sys.executable, "-m", "aonet", "demo", "--run", str(world["run"]), "--port", str(port),
+                             "--votes", str(tmp_path / "votes.csv"), *FAST], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(240):
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=1)
+                break
+            except OSError:
+                time.sleep(0.5)
+        assert len(_demo_folders(tmp)) == 1
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    assert _demo_folders(tmp) == set()
