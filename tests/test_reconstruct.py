@@ -294,8 +294,10 @@ def test_cli_all_good_and_options(run_dir, tmp_path, capsys):
     assert code == 0, capsys.readouterr().err
     mesh = trimesh.load(tmp_path / "o" / "a.obj", force="mesh")
     assert 0 < len(mesh.faces) < 2000  # 7496 faces without --simplify
-    assert main(["reconstruct", str(tmp_path / "a.png"), "-o", str(tmp_path / "o"), "--run", str(run_dir),
-                 "--threshold", "1.5"]) == 2
+    with pytest.raises(SystemExit) as refused:  # refused by argparse, before the model is loaded
+        main(["reconstruct", str(tmp_path / "a.png"), "-o", str(tmp_path / "o"), "--run", str(run_dir),
+              "--threshold", "1.5"])
+    assert refused.value.code == 2
     assert "threshold" in capsys.readouterr().err
 
 
