@@ -25,6 +25,8 @@ import logging
 import math
 import os
 import random
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
@@ -42,13 +44,14 @@ from aonet.checkpoint import (
     MODEL_FILE,
     atomic_write_json,
     load_checkpoint,
+    read_config,
     save_checkpoint,
     save_model,
     set_rng_state,
 )
-from aonet.config import Config, config_to_dict
+from aonet.config import Config, apply_overrides, config_from_dict, config_to_dict, get_config
 from aonet.device import keep_freed_memory, select_device
-from aonet.errors import AonetError
+from aonet.errors import EXIT_REQUEUE, EXIT_SIGTERM, AonetError, Interrupted
 from aonet.fileio import atomic_write_text
 
 log = logging.getLogger("aonet.training")
@@ -56,6 +59,7 @@ log = logging.getLogger("aonet.training")
 LATEST = Path("checkpoints") / "latest.safetensors"
 LOG_FILE = "log.jsonl"
 SUMMARY_FILE = "summary.json"
+TRAIN_CONFIG_FILE = "train_config.json"
 #: config fields that may differ between a run and its resumption (they do not change the result)
 RUNTIME_FIELDS = ("train.max_steps", "train.max_time", "data.root", "data.workers", "train.device")
 
@@ -384,6 +388,114 @@ def _diff_configs(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> lis
     return out
 
 
+def _read_train_config(run_dir: Path) -> Config | None:
+    """The config a run was started with (`run_dir/train_config.json`, written before the first step), or None."""
+    path = run_dir / TRAIN_CONFIG_FILE
+    if not path.is_file():
+        return None
+    try:
+        return config_from_dict(json.loads(path.read_text()))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise AonetError(f"{path}: not valid JSON ({exc})") from None
+    except AonetError as exc:
+        raise AonetError(f"{path}: {exc}") from None
+
+
+def resolve_resume_config(
+    run_dir: str | os.PathLike,
+    *,
+    preset: str | None = None,
+    data_root: str | None = None,
+    device: str | None = None,
+    overrides: Sequence[str] = (),
+) -> Config:
+    """The config to resume `run_dir` with: the run's own, never a default.
+
+    The run's config is the one embedded in `checkpoints/latest.safetensors` when there is a checkpoint (the
+    weights and optimizer state were made with it), else `train_config.json` (written before the first step, so
+    a run killed before its first checkpoint still has it; `train` then starts that config from step 0).
+    Explicit settings are checked against it: `data_root`, `device` and overrides of RUNTIME_FIELDS (where the
+    data lives, the device, the step or time budget) are applied, and `train` records them in train_config.json;
+    any other difference, from `preset` or `overrides`, is refused naming the fields, because a resumed run
+    continues one optimisation and a changed config would make it neither the old run nor a new one. With
+    `preset` given and nothing to resume, the preset's config is returned (a new run: job scripts may always
+    pass --resume).
+
+    Args:
+        run_dir: the run folder (`aonet train --out`).
+        preset, data_root, device, overrides: what the command line gave (--preset, --data, --device, --set).
+
+    Returns:
+        the Config to pass to `train(cfg, run_dir, resume=True)`.
+
+    Raises:
+        AonetError: nothing to resume and no preset, an unreadable run config, or settings that differ from the
+            run's (each field named with both values).
+    """
+    run_dir = Path(run_dir)
+    latest = run_dir / LATEST
+    from_checkpoint = read_config(latest) if latest.is_file() else None
+    is_main = _dist_env()[0] == 0
+    try:
+        from_file = _read_train_config(run_dir)
+    except AonetError as exc:
+        if from_checkpoint is None:
+            raise
+        from_file = None  # the checkpoint's config is the run's; train() rewrites the file from it
+        if is_main:
+            log.warning(f"{exc}; resuming with the config in {latest}")
+    if from_checkpoint is None and from_file is None:
+        if preset is None:
+            what = "is empty" if run_dir.is_dir() else "does not exist"
+            raise AonetError(
+                f"{run_dir}: nothing to resume: the folder {what} (no {TRAIN_CONFIG_FILE}, no {LATEST}); "
+                "start a new run with --preset and --data, without --resume"
+            )
+        cfg = get_config(preset)
+        if data_root is not None:
+            cfg.data.root = data_root
+        if device is not None:
+            cfg.train.device = device
+        apply_overrides(cfg, overrides)
+        if is_main:
+            log.info(f"{run_dir}: nothing to resume; starting a new run ({cfg.name})")
+        return cfg
+    base = from_checkpoint if from_checkpoint is not None else from_file
+    if from_checkpoint is not None and from_file is not None and is_main:
+        stale = _diff_configs(config_to_dict(from_checkpoint), config_to_dict(from_file))
+        if stale:
+            log.warning(f"{run_dir / TRAIN_CONFIG_FILE} differs from the config in {latest} "
+                        f"({'; '.join(stale)}); resuming with the checkpoint's")
+    requested = [("--set", _with_settings(_copy_config(base), data_root, device, overrides))]
+    if preset is not None:
+        requested.append((f"--preset {preset}", _with_settings(get_config(preset), data_root, device, overrides)))
+    for label, cfg in requested:
+        diffs = _diff_configs(config_to_dict(base), config_to_dict(cfg))
+        if diffs:
+            raise AonetError(
+                f"{run_dir}: --resume continues the run's own config, but {label} differs from it: "
+                + "; ".join(diffs) + " (drop those options, or start a new run with another --out)"
+            )
+    cfg = requested[0][1]
+    if from_checkpoint is None and is_main:
+        log.info(f"{run_dir}: no checkpoint yet (the first is written at step {cfg.train.checkpoint_every}); "
+                 f"starting the run's own config ({cfg.name}, from {TRAIN_CONFIG_FILE}) from step 0")
+    return cfg
+
+
+def _copy_config(cfg: Config) -> Config:
+    """A copy of `cfg` whose sections can be changed without touching the original."""
+    return replace(cfg, model=replace(cfg.model), data=replace(cfg.data), train=replace(cfg.train))
+
+
+def _with_settings(cfg: Config, data_root: str | None, device: str | None, overrides: Sequence[str]) -> Config:
+    if data_root is not None:
+        cfg.data.root = data_root
+    if device is not None:
+        cfg.train.device = device
+    return apply_overrides(cfg, overrides)
+
+
 def _default_datasets(cfg: Config) -> tuple[Any, Any]:
     from aonet.data import ShapeNetDataset
 
@@ -421,8 +533,11 @@ def train(
     Args:
         cfg: the full Config (model, data, train). `train.batch_size` is the global batch.
         out_dir: the run directory. Without `resume` it must not already hold a checkpoint.
-        resume: continue from `out_dir/checkpoints/latest.safetensors` if it exists (otherwise start fresh).
-            The run's stored config is used; `cfg` may differ only in RUNTIME_FIELDS (e.g. max_steps).
+        resume: continue from `out_dir/checkpoints/latest.safetensors` if it exists (otherwise start from step
+            0). The run's stored config is used; `cfg` may differ only in RUNTIME_FIELDS (e.g. max_steps).
+            `resolve_resume_config(out_dir)` gives the run's own config. A folder holding only a
+            train_config.json (a run stopped before its first checkpoint) is restarted from step 0, with or
+            without `resume`, but only with the same config.
         max_steps, max_time: override `cfg.train.max_steps` / `cfg.train.max_time` (seconds of this call).
         train_dataset, val_dataset: datasets with ShapeNetDataset's item keys and `set_epoch`; by default
             built from `cfg.data` (val with points_iou).
@@ -433,9 +548,16 @@ def train(
         n_render: validation shapes drawn into the TensorBoard prediction grid (0 = none).
         on_step: called on rank 0 as on_step(step, loss) after every optimizer step (e.g. for tests).
 
+    Signals: while training (in the main thread), SIGTERM and SIGUSR1 stop the run after the current step
+    (under DDP every rank stops at the same step: the flag is all-reduced with the loss), save
+    checkpoints/latest.safetensors and raise Interrupted with exit code EXIT_SIGTERM (143) or EXIT_REQUEUE
+    (75); SIGINT (KeyboardInterrupt) saves it too and is re-raised. The previous handlers are restored after.
+
     Raises:
         AonetError: a bad config, fp16 without CUDA, a config mismatch on resume, an existing run without
-            `resume`; TrainingDiverged when the loss becomes NaN/inf (the last good checkpoint is kept).
+            `resume`; TrainingDiverged when the loss becomes NaN/inf (the last good checkpoint is kept; the
+            message says whether the training data or the weights were not finite).
+        Interrupted: SIGTERM or SIGUSR1 (after saving latest).
         FileNotFoundError: no dataset at `cfg.data.root`.
     """
     run_dir = Path(out_dir)
@@ -456,6 +578,13 @@ def train(
             raise AonetError(f"{run_dir}: cannot resume with a different config: " + "; ".join(diffs))
         name = ckpt.config.name
         cfg.name = name
+    elif (started := _read_train_config(run_dir)) is not None:  # a run stopped before its first checkpoint
+        diffs = _diff_configs(config_to_dict(started), config_to_dict(cfg))
+        if diffs:
+            raise AonetError(
+                f"{run_dir} holds a run started with a different config ({'; '.join(diffs)}); continue it with "
+                f"`aonet train --out {run_dir} --resume`, or choose another --out"
+            )
     check_config(cfg)
     tc = cfg.train
 
@@ -555,7 +684,7 @@ def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *
     writer = None
     if is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(run_dir / "train_config.json", config_to_dict(cfg))
+        atomic_write_json(run_dir / TRAIN_CONFIG_FILE, config_to_dict(cfg))
         _truncate_log(run_dir / LOG_FILE, start_step)
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -622,6 +751,8 @@ def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *
     window: list[float] = []
     stop_reason = "max_steps"
     last_val_step: int | None = None
+    stop_signals = _StopSignals()
+    stop_signals.install()
     try:
         for batch in loader:
             images = batch["image"].to(device, non_blocking=True)
@@ -632,8 +763,12 @@ def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *
             with _autocast(device, tc.amp):
                 logits = fwd_model(points, images)
             loss = occupancy_loss(logits, occupancies)
+            local_loss = float(loss.detach())
+            bad_data = not math.isfinite(local_loss) and not _batch_is_finite(batch)
             over_time = tc.max_time > 0 and time.monotonic() - t_start >= tc.max_time
-            flags = torch.tensor([float(loss.detach()), float(over_time)], dtype=torch.float64, device=device)
+            # one all-reduce per step: mean loss, and whether any rank ran out of time, saw bad data or a signal
+            flags = torch.tensor([local_loss, float(over_time), float(bad_data), *stop_signals.flags()],
+                                 dtype=torch.float64, device=device)
             if distributed:
                 import torch.distributed as dist
 
@@ -641,10 +776,9 @@ def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *
                 flags[0] /= world
             loss_value = float(flags[0])
             if not math.isfinite(loss_value):
-                raise TrainingDiverged(
-                    f"training loss became {loss_value} at step {step + 1}; stopped. The last good checkpoint is "
-                    f"{run_dir / LATEST} (step {_latest_step(run_dir)}); try a lower train.lr or train.amp=none"
-                )
+                raise TrainingDiverged(_divergence_message(
+                    loss_value, step, run_dir, cfg, batch, train_ds, rank, world, raw_model, bool(flags[2] > 0)
+                ))
             optimizer.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(optimizer)
@@ -672,9 +806,22 @@ def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *
             if step % tc.checkpoint_every == 0:
                 state["elapsed"] = elapsed_before + time.monotonic() - t_start
                 save_latest(step)
+            if (flags[3] > 0 or flags[4] > 0) and step < tc.max_steps:  # a signal on any rank: all stop here
+                stop_reason = "SIGTERM" if flags[3] > 0 else "SIGUSR1"
+                break
             if flags[1] > 0:
                 stop_reason = "max_time"
                 break
+        if stop_reason in ("SIGTERM", "SIGUSR1"):
+            state["elapsed"] = elapsed_before + time.monotonic() - t_start
+            save_latest(step)
+            if distributed:
+                import torch.distributed as dist
+
+                dist.barrier()  # no rank exits before rank 0 has saved
+            code = EXIT_SIGTERM if stop_reason == "SIGTERM" else EXIT_REQUEUE
+            raise Interrupted(f"stopped by {stop_reason} at step {step}; saved {run_dir / LATEST} "
+                              f"(resume with: aonet train --out {run_dir} --resume)", code)
         if len(val_ds) and last_val_step != step and (step > start_step or state["best"] is None):
             run_validation(step)  # the final weights are always validated (and may be the best)
         elif not len(val_ds) and is_main:
@@ -689,6 +836,7 @@ def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *
             log.info(f"interrupted at step {step}; saved {run_dir / LATEST} (resume with --resume)")
         raise
     finally:
+        stop_signals.restore()
         if bar is not None:
             bar.close()
         if writer is not None:
@@ -705,6 +853,77 @@ def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *
         log.info(f"done: step {step} ({stop_reason}); best val {tc.select_metric} {state['best']} at step "
                  f"{state['best_step']} -> {run_dir / MODEL_FILE}")
     return run_dir
+
+
+class _StopSignals:
+    """Turns SIGTERM and SIGUSR1 into flags the training loop checks after every step (instead of dying there).
+
+    `install` replaces the handlers only in the main thread (Python allows no other) and `restore` puts the
+    previous ones back. DataLoader workers forked meanwhile inherit the flag-setting handler, so a signal sent
+    to the whole process group (`timeout`, SLURM) does not kill them mid-batch.
+    """
+
+    NAMES = ("SIGTERM", "SIGUSR1")
+
+    def __init__(self) -> None:
+        self.received: dict[str, bool] = dict.fromkeys(self.NAMES, False)
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.received[signal.Signals(signum).name] = True
+
+    def install(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for name in self.NAMES:
+            sig = getattr(signal, name, None)  # no SIGUSR1 on Windows
+            if sig is not None:
+                self._previous[sig] = signal.signal(sig, self._handle)
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+        self._previous.clear()
+
+    def flags(self) -> list[float]:
+        """[SIGTERM received, SIGUSR1 received] as 0.0 / 1.0."""
+        return [float(self.received[name]) for name in self.NAMES]
+
+
+def _batch_is_finite(batch: dict[str, torch.Tensor]) -> bool:
+    return all(bool(torch.isfinite(batch[k]).all()) for k in ("image", "points", "occupancies"))
+
+
+def _divergence_message(loss_value: float, step: int, run_dir: Path, cfg: Config, batch: dict[str, torch.Tensor],
+                        train_ds: Any, rank: int, world: int, model: nn.Module, bad_data: bool) -> str:
+    """Why the loss of step `step + 1` is not finite -- bad training data or diverged weights -- and what is left."""
+    latest_step = _latest_step(run_dir)
+    if latest_step is None:
+        kept = (f"No checkpoint was saved before (the first is written at step {cfg.train.checkpoint_every}), "
+                "so there is nothing to resume")
+    else:
+        kept = f"The last good checkpoint is {run_dir / LATEST} (step {latest_step})"
+    if bad_data:
+        share = cfg.train.batch_size // world
+        keys = step_indices(len(train_ds), cfg.train.batch_size, cfg.train.seed, step)[rank * share : (rank + 1) * share]
+        models = getattr(train_ds, "models", None)
+        bad: dict[str, list[str]] = {}
+        for field_name in ("image", "points", "occupancies"):
+            rows = (~torch.isfinite(batch[field_name].flatten(1))).any(1).nonzero().flatten().tolist()
+            for i in rows:
+                idx = keys[i][1]
+                name = "/".join(models[idx]) if models is not None else f"item {idx}"
+                if field_name not in bad.setdefault(name, []):  # a shape can be in a batch more than once
+                    bad[name].append(field_name)
+        where = ", ".join(f"{name} ({', '.join(fields)})" for name, fields in bad.items()) or "another process's share"
+        return (f"training loss became {loss_value} at step {step + 1} because the training data is not finite: "
+                f"NaN or inf in {where} of {cfg.data.root}; stopped. Fix or remove those shapes (the learning rate "
+                f"is not the cause). {kept}")
+    weights_bad = [n for n, p in model.named_parameters() if not bool(torch.isfinite(p).all())]
+    cause = (f"the weights are not finite ({', '.join(weights_bad[:3])}{' ...' if len(weights_bad) > 3 else ''}): "
+             "training diverged" if weights_bad else "the network's output overflowed")
+    return (f"training loss became {loss_value} at step {step + 1}: {cause}; stopped. {kept}; try a lower "
+            "train.lr or train.amp=none")
 
 
 def _latest_step(run_dir: Path) -> int | None:

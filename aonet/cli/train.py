@@ -12,12 +12,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="train an occupancy network on a dataset in ONet's layout",
         description="Train an occupancy network. Under torchrun (e.g. `torchrun --nproc_per_node 4 -m aonet train "
         "...`) every process trains a shard of the global batch (train.batch_size) with DDP.",
+        epilog="signals: SIGINT (Ctrl-C) saves OUT/checkpoints/latest.safetensors and exits 130; SIGTERM "
+        "(preemption, `timeout`, Kubernetes) finishes the current step, saves it and exits 143; SIGUSR1 (e.g. "
+        "SLURM's `--signal=USR1@120` before a time limit) does the same and exits 75: requeue the job and rerun "
+        "the same command with --resume. Under torchrun every rank stops at the same step; torchrun forwards "
+        "SIGTERM to its workers (SIGUSR1 too with TORCHELASTIC_SIGNALS_TO_HANDLE=SIGTERM,SIGINT,SIGUSR1), waits 30 s "
+        "before killing them, and exits with its own code.",
     )
     p.add_argument("--preset", help="preset(s) joined by '+', e.g. onet, paper+attn12, tiny (default onet; "
-                   "with --resume, the run's own config)")
-    p.add_argument("--data", help="dataset root (sets data.root)")
+                   "with --resume, the run's own config: a preset that differs from it is refused)")
+    p.add_argument("--data", help="dataset root (sets data.root; with --resume, where the run's dataset now lives)")
     p.add_argument("--out", required=True, help="run directory to write")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.safetensors")
+    p.add_argument("--resume", action="store_true",
+                   help="continue OUT with its own config: from OUT/checkpoints/latest.safetensors, or from step 0 "
+                   "if it was stopped before its first checkpoint (OUT/train_config.json); --set may change only "
+                   "train.max_steps, train.max_time, train.device, data.root and data.workers")
     p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps in total")
     p.add_argument("--max-time", type=float, help="stop after this many seconds of this invocation")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
@@ -32,22 +41,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from aonet.checkpoint import read_config
     from aonet.config import apply_overrides, get_config
-    from aonet.training import LATEST, train
+    from aonet.training import resolve_resume_config, train
 
-    latest = Path(args.out) / LATEST
-    if args.resume and args.preset is None and latest.is_file():
-        cfg = read_config(latest)
+    if args.resume:
+        cfg = resolve_resume_config(args.out, preset=args.preset, data_root=args.data, device=args.device,
+                                    overrides=args.set)
     else:
         cfg = get_config(args.preset or "onet")
-    if args.data:
-        cfg.data.root = args.data
-    if args.device:
-        cfg.train.device = args.device
-    apply_overrides(cfg, args.set)
+        if args.data:
+            cfg.data.root = args.data
+        if args.device:
+            cfg.train.device = args.device
+        apply_overrides(cfg, args.set)
     run_dir = train(
         cfg, args.out, resume=args.resume, max_steps=args.max_steps, max_time=args.max_time,
         progress=not args.no_progress, sync_bn=not args.no_sync_bn, channels_last=args.channels_last,
