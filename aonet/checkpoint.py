@@ -106,13 +106,67 @@ def _read_metadata(path: Path) -> dict[str, str]:
         raise AonetError(f"{path}: not a valid safetensors checkpoint ({exc})") from None
 
 
+def _check_config_file(weights: Path, embedded: Config) -> None:
+    """Refuse a run whose config.json was edited: the config embedded in the weights is the one they were made
+    with and the one aonet uses, so a config.json that says otherwise would be silently ignored.
+
+    Raises:
+        AonetError: naming config.json and every field that differs (both values).
+    """
+    cfg_file = weights.parent / CONFIG_FILE
+    if weights.name != MODEL_FILE or not cfg_file.is_file():
+        return
+    try:
+        edited = config_to_dict(config_from_dict(json.loads(cfg_file.read_text())))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise AonetError(f"{cfg_file}: not valid JSON ({exc}); {weights.name} holds the run's config, so the "
+                         f"file can be deleted or restored") from None
+    except AonetError as exc:
+        raise AonetError(f"{cfg_file}: {exc}") from None
+
+    def diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
+        out = []
+        for key in sorted(set(a) | set(b)):
+            va, vb = a.get(key), b.get(key)
+            if isinstance(va, dict) and isinstance(vb, dict):
+                out += diff(va, vb, f"{prefix}{key}.")
+            elif va != vb:
+                out.append(f"{prefix}{key} (config.json {vb!r}, weights {va!r})")
+        return out
+
+    changed = diff(config_to_dict(embedded), edited)
+    if changed:
+        raise AonetError(
+            f"{cfg_file} differs from the config embedded in {weights.name}: {'; '.join(changed)}. The weights "
+            "were made with their embedded config and aonet always uses it, so edits to config.json have no "
+            "effect: restore it (or delete it), and use command options (e.g. --threshold) for per-run choices"
+        )
+
+
+def _check_finite(weights: Path, state: dict[str, torch.Tensor]) -> None:
+    """Refuse weights holding NaN or inf: every mesh from them would be empty, for no visible reason."""
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise AonetError(
+            f"{weights}: {len(bad)} of {len(state)} weight tensors contain NaN or inf ({', '.join(bad[:3])}"
+            f"{' ...' if len(bad) > 3 else ''}): the model is unusable (did its training diverge? use an earlier "
+            "checkpoint)"
+        )
+
+
 def read_config(path: str | os.PathLike) -> Config:
     """The Config stored with a run directory or weights file: the file's embedded config, else the
-    config.json beside it (the same lookup as `load_model`)."""
+    config.json beside it (the same lookup as `load_model`).
+
+    Raises:
+        AonetError: also when a config.json beside a model.safetensors differs from its embedded config.
+    """
     weights = _resolve_weights(Path(path))
     meta = _read_metadata(weights)
     if "config" in meta:
-        return _config_from_meta(meta, weights)
+        cfg = _config_from_meta(meta, weights)
+        _check_config_file(weights, cfg)
+        return cfg
     cfg_file = weights.parent / CONFIG_FILE
     if not cfg_file.is_file():
         raise AonetError(f"{weights}: no config in its metadata and no {CONFIG_FILE} beside it")
@@ -127,15 +181,17 @@ def load_model(path: str | os.PathLike, device: str | torch.device | None = None
 
     Raises:
         FileNotFoundError: no such run directory / file.
-        AonetError: the file is not a valid checkpoint or does not match its config.
+        AonetError: the file is not a valid checkpoint, does not match its config, holds NaN/inf weights, or
+            the config.json beside it was edited (differs from the embedded config).
     """
     from aonet.models import build_model
 
     path = Path(path)
     weights = _resolve_weights(path)
     tensors, meta = _read_safetensors(weights)
-    cfg = _config_from_meta(meta, weights) if "config" in meta else read_config(path)  # the file's own first
+    cfg = read_config(weights)  # the file's own config first (and config.json beside it must agree)
     cfg.model.pretrained = None  # weights come from the file
+    _check_finite(weights, _model_tensors(tensors))
     model = build_model(cfg.model)
     try:
         model.load_state_dict(_model_tensors(tensors), strict=True)

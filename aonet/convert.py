@@ -13,7 +13,9 @@ from __future__ import annotations
 import io
 import os
 import pickle
+import pickletools
 import re
+import zipfile
 from pathlib import Path
 
 import torch
@@ -87,18 +89,60 @@ def aonet_to_onet_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tenso
     return out
 
 
+def _damage(path: Path) -> str | None:
+    """Why a .pt file is incomplete, judged from its structure without unpickling anything; None if it looks whole.
+
+    The zip format (torch >= 1.6) must have its central directory and matching CRCs. The legacy format (ONet's
+    release) starts with five pickles (magic number, protocol, system info, the object, storage keys), each of
+    which must run to its STOP opcode (`pickletools` only parses, it executes nothing).
+    """
+    with path.open("rb") as f:
+        head = f.read(4)
+    if head == b"PK\x03\x04":
+        try:
+            with zipfile.ZipFile(path) as archive:
+                bad = archive.testzip()
+        except (zipfile.BadZipFile, OSError, EOFError) as exc:
+            return f"incomplete zip archive: {exc}"
+        return f"CRC mismatch in {bad}" if bad is not None else None
+    with path.open("rb") as f:
+        try:
+            for _ in range(5):
+                for _op in pickletools.genops(f):
+                    pass
+        except Exception as exc:  # ValueError("pickle exhausted before seeing STOP"), truncated arguments, ...
+            return f"its pickled header ends early at byte {f.tell()} of {path.stat().st_size} ({exc})"
+    return None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def read_onet_checkpoint(path: str | os.PathLike) -> dict[str, torch.Tensor]:
-    """The model state dict of an ONet .pt checkpoint, loaded without executing pickled code."""
+    """The model state dict of an ONet .pt checkpoint, loaded without executing pickled code.
+
+    Raises:
+        FileNotFoundError: no such file. AonetError: a truncated or corrupt file (said so), or one holding
+        pickled objects other than tensors (refused).
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else "unsupported pickle content"
-        raise AonetError(f"{path}: refused: the file contains pickled objects other than tensors ({first})") from None
+        damage = _damage(path)
+        if damage is not None:  # a cut-off global name reads like a disallowed one: say what really happened
+            raise AonetError(f"{path}: truncated or corrupt file ({damage})") from None
+        raise AonetError(
+            f"{path}: refused: the file contains pickled objects other than tensors ({_first_line(exc)})"
+        ) from None
     except Exception as exc:
-        raise AonetError(f"{path}: not a readable PyTorch checkpoint ({type(exc).__name__}: {exc})") from None
+        damage = _damage(path)
+        reason = damage if damage is not None else f"{type(exc).__name__}: {_first_line(exc)}"
+        raise AonetError(f"{path}: truncated or corrupt file, not a readable PyTorch checkpoint ({reason})") from None
     state = obj.get("model", obj) if isinstance(obj, dict) else None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise AonetError(f"{path}: expected {{'model': state_dict}} of tensors (an ONet checkpoint)")

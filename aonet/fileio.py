@@ -1,14 +1,15 @@
 """Atomic file writes: a temporary file in the same folder, fsync, rename, fsync the folder.
 
 A crash or a full disk never leaves a half-written file under the final name; readers see the old file or the
-new one. Used for checkpoints, meshes, tables and dataset files.
+new one. Used for checkpoints, meshes, tables and dataset files. Files get the permissions an ordinary `open`
+would give them (0666 minus the umask, e.g. group-readable on a shared cluster), not mkstemp's 0600.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write `data` to `path` atomically: temp file in the same folder, fsync, rename, fsync the folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = _create_temp(path)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -36,6 +37,21 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         os.fsync(dir_fd)
     finally:
         os.close(dir_fd)
+
+
+def _create_temp(path: Path) -> tuple[int, str]:
+    """A new, exclusive temporary file beside `path`, created with mode 0666 so that the kernel applies the
+    umask (and a default ACL) exactly as for an ordinary open(); no umask is read or changed (that would race
+    with other threads). Returns (fd, name)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    flags |= getattr(os, "O_BINARY", 0)
+    for _ in range(100):
+        tmp = str(path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            return os.open(tmp, flags, 0o666), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{path.parent}: could not create a temporary file for {path.name}")
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:

@@ -2,7 +2,7 @@
 
 `generate(run, data_root, split, out)` writes ``out/meshes/<synset>/<model>.off`` (the layout of ONet's
 `generate.py`, so `aonet eval` scores either), the input image the network saw as ``out/input/<synset>/<model>.png``,
-per-mesh timings in ``out/generation.csv`` and a summary in ``out/generation.json``. Meshes are in the normalised
+per-mesh timings in ``out/generation.csv`` (a row appended as each mesh is written) and a summary in ``out/generation.json``. Meshes are in the normalised
 object frame of the data. Existing meshes are kept unless `overwrite`, so an interrupted run resumes.
 """
 
@@ -133,6 +133,10 @@ def generate(
 
     rows: list[dict[str, Any]] = []
     skipped = 0
+    timing_file = out / "generation.csv"  # one row appended per mesh as it is written: a rerun keeps earlier rows
+    if overwrite or not timing_file.is_file() or timing_file.stat().st_size == 0:
+        with timing_file.open("w", newline="") as f:
+            csv.DictWriter(f, fieldnames=TIMING_FIELDS).writeheader()
     bar = tqdm(indices, desc="generate", unit="mesh", disable=not progress, dynamic_ncols=True)
     for idx in bar:
         synset, model_id = dataset.models[idx]
@@ -162,16 +166,10 @@ def generate(
             "seconds_refine": seconds["refine"], "seconds_extract": t3 - t2, "seconds_total": time.perf_counter() - t0,
         }  # fmt: skip
         rows.append(row)
+        with timing_file.open("a", newline="") as f:
+            csv.DictWriter(f, fieldnames=TIMING_FIELDS).writerow(
+                {k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in row.items()})
         bar.set_postfix(mesh_s=f"{row['seconds_encode'] + row['seconds_extract']:.2f}", faces=len(mesh.faces))
-
-    timing_file = out / "generation.csv"
-    append = timing_file.exists() and not overwrite
-    with timing_file.open("a" if append else "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=TIMING_FIELDS)
-        if not append:
-            writer.writeheader()
-        for row in rows:
-            writer.writerow({k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in row.items()})
 
     def mean(key: str) -> float | None:
         return float(np.mean([r[key] for r in rows])) if rows else None

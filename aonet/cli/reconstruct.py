@@ -11,7 +11,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("images", nargs="+", help="image files, folders of images, or glob patterns")
     p.add_argument("-o", "--out", required=True, help="folder for the meshes")
     _add_model_args(p, required=True)
-    p.add_argument("--category", help="use this category's model (name or synset), bypassing the router")
+    p.add_argument("--category", help="with --ensemble: use this category's model (name or synset), bypassing the "
+                   "router")
     p.add_argument("--format", default="obj", choices=("obj", "ply", "off", "glb", "stl"), help="mesh file format")
     _add_extract_args(p)
     p.add_argument("--save-input", action="store_true", help="also write the framed input image as <name>_input.png")
@@ -108,6 +109,9 @@ def run_reconstruct(args: argparse.Namespace) -> int:
 
     if args.threshold is not None and not 0.0 < args.threshold < 1.0:
         raise AonetError(f"--threshold must be in (0, 1), got {args.threshold}")
+    if args.category is not None and args.run:
+        raise AonetError(f"--category {args.category!r} picks a model of an --ensemble; --run {args.run} is one "
+                         "model that reconstructs every image: drop --category")
     paths, failures = expand_inputs(args.images)
     rec = load_reconstructor(args)
 

@@ -74,8 +74,9 @@ class BuildSummary:
 
     Attributes:
         out: dataset root. total: shapes in this shard. built: shapes built now. skipped: shapes already built
-        (resumed). failed: (source, reason) per failed shape. seconds: wall time of the run. shape_seconds:
-        build time of each shape attempted (in its worker process).
+        (resumed). failed: (source, reason) per failed shape. ignored: (path, reason) per entry of the mesh
+        folder that is not a mesh (e.g. a folder named x.obj with no mesh inside). seconds: wall time of the
+        run. shape_seconds: build time of each shape attempted (in its worker process).
     """
 
     out: Path
@@ -83,6 +84,7 @@ class BuildSummary:
     built: int = 0
     skipped: int = 0
     failed: list[tuple[str, str]] = field(default_factory=list)
+    ignored: list[tuple[str, str]] = field(default_factory=list)
     seconds: float = 0.0
     shape_seconds: list[float] = field(default_factory=list)
 
@@ -93,6 +95,11 @@ class BuildSummary:
             f"in {self.seconds:.1f} s -> {self.out}"
         ]
         lines += [f"  FAILED {source}: {reason}" for source, reason in self.failed]
+        if self.ignored:
+            lines.append(f"ignored {len(self.ignored)} entries of the mesh folder that are not meshes:")
+            lines += [f"  IGNORED {path}: {reason}" for path, reason in self.ignored[:20]]
+            if len(self.ignored) > 20:
+                lines.append(f"  ... and {len(self.ignored) - 20} more")
         return "\n".join(lines)
 
 
@@ -293,14 +300,25 @@ def _pick_mesh(model_dir: Path) -> Path | None:
     return found[0] if found else None
 
 
-def collect_meshes(source: str | os.PathLike, category: str | None = None) -> list[tuple[str, str, Path]]:
+def _not_a_mesh(path: Path) -> str:
+    """Why a non-hidden entry of a mesh folder is not taken as a model."""
+    if path.is_dir():
+        kind = "a folder named like a mesh file" if path.suffix.lower() in MESH_EXTENSIONS else "a folder"
+        return f"{kind}, with no mesh file ({', '.join(MESH_EXTENSIONS)}) inside"
+    return f"not a mesh file ({', '.join(MESH_EXTENSIONS)})"
+
+
+def collect_meshes(
+    source: str | os.PathLike, category: str | None = None, ignored: list[tuple[str, str]] | None = None
+) -> list[tuple[str, str, Path]]:
     """List the (category id, model id, mesh path) of a mesh collection.
 
     `source` is either a folder or a list file:
     - folder: each subfolder is a category (known names like "chair" map to their synset id; other names are
       kept). Inside a category, a mesh file is a model named by its stem, and a subfolder is a model named by
       the subfolder (its mesh found recursively: ShapeNetCore's ``<id>/models/model_normalized.obj``).
-      Mesh files directly in `source` go to `category` (default: the folder's name).
+      Mesh files directly in `source` go to `category` (default: the folder's name). Other entries (not
+      hidden) are appended to `ignored` as (path, reason), e.g. a folder named x.obj with no mesh inside.
     - list file (any other file): one mesh per line, ``PATH`` or ``CATEGORY<TAB>PATH``; relative paths are
       relative to the list file; the model id is the file stem; lines starting with '#' are ignored.
 
@@ -313,16 +331,24 @@ def collect_meshes(source: str | os.PathLike, category: str | None = None) -> li
     entries: list[tuple[str, str, Path]] = []
     if source.is_dir():
         loose = category or source.name
+        skip = ignored if ignored is not None else []
         for entry in sorted(source.iterdir()):
             if _is_mesh(entry):
                 entries.append((_category_id(loose), entry.stem, entry))
             elif entry.is_dir() and not entry.name.startswith("."):
                 cat = _category_id(entry.name)
-                for item in sorted(entry.iterdir()):
+                items = [item for item in sorted(entry.iterdir()) if not item.name.startswith(".")]
+                for item in items:
                     if _is_mesh(item):
                         entries.append((cat, item.stem, item))
-                    elif item.is_dir() and not item.name.startswith(".") and (mesh := _pick_mesh(item)):
+                    elif item.is_dir() and (mesh := _pick_mesh(item)):
                         entries.append((cat, item.name, mesh))
+                    else:
+                        skip.append((str(item), _not_a_mesh(item)))
+                if not items:
+                    skip.append((str(entry), _not_a_mesh(entry)))
+            elif not entry.name.startswith("."):
+                skip.append((str(entry), _not_a_mesh(entry)))
     else:
         for lineno, line in enumerate(source.read_text().splitlines(), 1):
             line = line.strip()
@@ -339,7 +365,8 @@ def collect_meshes(source: str | os.PathLike, category: str | None = None) -> li
             cat = cat.strip() or category or "meshes"
             entries.append((_category_id(cat), path.stem, path))
     if not entries:
-        raise AonetError(f"{source}: no mesh files ({', '.join(MESH_EXTENSIONS)}) found")
+        extra = f"; ignored {', '.join(f'{p} ({why})' for p, why in skip[:3])}" if source.is_dir() and skip else ""
+        raise AonetError(f"{source}: no mesh files ({', '.join(MESH_EXTENSIONS)}) found{extra}")
     seen: dict[tuple[str, str], Path] = {}
     for cat, model, path in entries:
         if (cat, model) in seen:
@@ -512,7 +539,8 @@ def build_dataset(
     Returns:
         BuildSummary (failed meshes named with their reasons).
     """
-    entries = collect_meshes(meshes, category)
+    ignored: list[tuple[str, str]] = []
+    entries = collect_meshes(meshes, category, ignored)
     jobs = [_Job(cat, model, str(path)) for cat, model, path in entries]
     names = {cat: NAMES.get(cat, cat) for cat, _, _ in entries}
     settings = BuildSettings(
@@ -525,9 +553,11 @@ def build_dataset(
         supersample=supersample,
     )
     _check_settings(settings)
-    return run_jobs(
+    summary = run_jobs(
         jobs, out, settings, names=names, workers=workers, shard=shard, splits=splits, progress=progress
     )
+    summary.ignored = ignored
+    return summary
 
 
 def build_synthetic(
