@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -16,7 +17,7 @@ import torch
 
 from aonet.checkpoint import load_checkpoint, load_model
 from aonet.config import get_config
-from aonet.errors import AonetError
+from aonet.errors import EXIT_REQUEUE, EXIT_SIGTERM, AonetError
 from aonet.training import (
     LATEST,
     StepBatchSampler,
@@ -138,8 +139,33 @@ def test_select_on_loss_keeps_lowest_val_loss(tiny_data, tmp_path):
 # ------------------------------------------------------------------------------------------------ resume
 
 
-def test_sigkill_and_resume_ends_bit_identical(tiny_data, tmp_path):
-    steps = 150
+KILL_STEPS = 150
+
+
+@pytest.fixture(scope="module")
+def straight_run(tiny_data, tmp_path_factory) -> Path:
+    """The uninterrupted run that the killed / signalled and resumed runs must equal bit for bit."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the subprocesses (--threads 1): the same reduction order
+    try:
+        cfg = tiny_cfg(tiny_data, max_steps=KILL_STEPS, checkpoint_every=20, validate_every=40)
+        return train(cfg, tmp_path_factory.mktemp("straight") / "run", progress=False, tensorboard=False)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _assert_same_run(resumed: Path, straight: Path) -> None:
+    a, b = _weights(resumed / LATEST), _weights(straight / LATEST)
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    best_a, best_b = load_model(resumed).state_dict(), load_model(straight).state_dict()
+    assert all(torch.equal(best_a[k], best_b[k]) for k in best_a)
+    assert [e["step"] for e in read_log(resumed)] == [e["step"] for e in read_log(straight)]
+    assert load_checkpoint(resumed / LATEST).optimizer_state["state"][0]["step"] == KILL_STEPS
+
+
+def test_sigkill_and_resume_ends_bit_identical(tiny_data, tmp_path, straight_run):
+    steps = KILL_STEPS
     args = ["--preset", "tiny", "--data", str(tiny_data), "--max-steps", str(steps), "--threads", "1",
             "--no-progress", "--set", "train.checkpoint_every=20", "train.validate_every=40"]
     killed = tmp_path / "killed"
@@ -165,17 +191,75 @@ def test_sigkill_and_resume_ends_bit_identical(tiny_data, tmp_path):
                              cwd=REPO, env=_env(), capture_output=True, text=True, timeout=180)
     assert resumed.returncode == 0, resumed.stderr
     assert f"resuming at step {at_kill}" in resumed.stderr
+    _assert_same_run(killed, straight_run)
 
-    cfg = tiny_cfg(tiny_data, max_steps=steps, checkpoint_every=20, validate_every=40)
-    straight = train(cfg, tmp_path / "straight", progress=False, tensorboard=False)
 
-    a, b = _weights(killed / LATEST), _weights(straight / LATEST)
-    assert a.keys() == b.keys()
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    best_a, best_b = load_model(killed).state_dict(), load_model(straight).state_dict()
-    assert all(torch.equal(best_a[k], best_b[k]) for k in best_a)
-    assert [e["step"] for e in read_log(killed)] == [e["step"] for e in read_log(straight)]
-    assert load_checkpoint(killed / LATEST).optimizer_state["state"][0]["step"] == steps
+def _logged_step(run: Path) -> int:
+    """The last step of a train event in run/log.jsonl (0 if none yet; a half-written line is skipped)."""
+    last = 0
+    if (run / "log.jsonl").is_file():
+        for line in (run / "log.jsonl").read_text().splitlines():
+            try:
+                event = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if event.get("event") == "train":
+                last = event["step"]
+    return last
+
+
+def _signal_midway(argv: list[str], run: Path, after_step: int, sig: signal.Signals) -> tuple[int, str]:
+    """Start `aonet train ARGV`, send `sig` once log.jsonl shows step `after_step`; (exit code, stderr)."""
+    proc = subprocess.Popen([sys.executable, "-m", "aonet", "train", *argv], cwd=REPO, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    try:
+        while _logged_step(run) < after_step and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.stderr.read()
+            time.sleep(0.02)
+        assert proc.poll() is None, "training finished before it could be signalled"
+        proc.send_signal(sig)
+        stderr = proc.communicate(timeout=60)[1]
+    finally:
+        proc.kill()
+        proc.wait()
+    return proc.returncode, stderr
+
+
+def test_sigterm_and_sigusr1_save_latest_exit_with_their_codes_and_resume_bit_identical(
+    tiny_data, tmp_path, straight_run
+):
+    """Preemption (SIGTERM) at step >= 30, then SLURM's time-limit warning (SIGUSR1) in the resumed run: each time
+    the step in progress is finished, latest is saved at that step (checkpoint_every is beyond the run, so only
+    the signal can have written it) and the exit code is the documented one; the last --resume ends
+    bit-identical to the uninterrupted run."""
+    run = tmp_path / "signalled"
+    resume = ["--out", str(run), "--resume", "--threads", "1", "--no-progress"]
+    first = ["--out", str(run), "--preset", "tiny", "--data", str(tiny_data), "--max-steps", str(KILL_STEPS),
+             "--threads", "1", "--no-progress", "--set", "train.checkpoint_every=1000", "train.validate_every=40"]
+    saved = 0
+    for argv, sig, code in ((first, signal.SIGTERM, EXIT_SIGTERM), (resume, signal.SIGUSR1, EXIT_REQUEUE)):
+        rc, stderr = _signal_midway(argv, run, saved + 30, sig)
+        at_signal = load_checkpoint(run / LATEST).train_state["step"]
+        assert rc == code, stderr
+        assert saved + 30 <= at_signal < KILL_STEPS
+        assert f"stopped by {sig.name} at step {at_signal}; saved {run / LATEST}" in stderr
+        assert "Traceback" not in stderr and not (run / "summary.json").exists()
+        if saved:
+            assert f"resuming at step {saved}" in stderr
+        saved = at_signal
+
+    resumed = subprocess.run([sys.executable, "-m", "aonet", "train", *resume], cwd=REPO, env=_env(),
+                             capture_output=True, text=True, timeout=180)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming at step {saved}" in resumed.stderr
+    _assert_same_run(run, straight_run)
+
+
+def test_signal_handlers_are_restored_after_training(tiny_data, tmp_path):
+    before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT)}
+    train(tiny_cfg(tiny_data, max_steps=2, validate_every=2), tmp_path / "run", progress=False, tensorboard=False)
+    assert {s: signal.getsignal(s) for s in before} == before
 
 
 def test_resume_extends_a_finished_run_and_checks_the_config(tiny_data, tmp_path):
@@ -237,6 +321,54 @@ def test_ddp_two_gloo_processes_follow_the_single_process_curve(tiny_data, tmp_p
     assert ((logits[0] > 0) != (logits[1] > 0)).float().mean() < 1e-3
 
 
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is `pid` (from /proc/*/stat: the field after the parenthesised name is the state,
+    then the parent id)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rpartition(")")[2].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _rank_of(pid: int) -> int | None:
+    env = dict(kv.split("=", 1) for kv in Path(f"/proc/{pid}/environ").read_text().split("\0") if "=" in kv)
+    return int(env["RANK"]) if "RANK" in env else None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/environ").is_file(), reason="finds torchrun's workers through /proc")
+def test_ddp_sigterm_to_one_rank_stops_every_rank_at_the_same_step(tiny_data, tmp_path):
+    """SIGTERM reaches only rank 1; rank 0 stops at the same step (the stop flag is all-reduced with the loss)
+    and saves latest there, so the checkpoint matches the step that rank 1 reports."""
+    run = tmp_path / "ddp"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "aonet",
+         "train", "--out", str(run), "--preset", "tiny", "--data", str(tiny_data), "--max-steps", "400",
+         "--threads", "1", "--no-progress", "--set", "train.log_every=1", "train.checkpoint_every=1000",
+         "train.validate_every=1000"],
+        cwd=REPO, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 120
+    try:
+        while _logged_step(run) < 5 and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.stderr.read()[-3000:]
+            time.sleep(0.02)
+        workers = {_rank_of(pid): pid for pid in _children(proc.pid)}
+        os.kill(workers[1], signal.SIGTERM)
+        stderr = proc.communicate(timeout=90)[1]
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # torchrun and its workers: never leave one behind
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    saved = load_checkpoint(run / LATEST).train_state["step"]
+    assert 5 <= saved < 400
+    assert f"stopped by SIGTERM at step {saved}" in stderr, stderr[-3000:]
+
+
 # ------------------------------------------------------------------------------------------------ guards
 
 
@@ -265,7 +397,8 @@ def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_good_checkpoint(
 
     cfg = tiny_cfg(tiny_data, max_steps=100, checkpoint_every=10, validate_every=10)
     ds = _PoisonedAfter(ShapeNetDataset(tiny_data, "train", img_size=64, n_points=512), n=8 * 25)
-    with pytest.raises(TrainingDiverged, match=r"loss became nan at step 26.*latest.safetensors \(step 20\)"):
+    with pytest.raises(TrainingDiverged, match=r"loss became nan at step 26 because the training data is not finite: "
+                       r"NaN or inf in item \d+ \(points\).*latest.safetensors \(step 20\)"):
         train(cfg, tmp_path / "run", train_dataset=ds, progress=False, tensorboard=False)
     ckpt = load_checkpoint(tmp_path / "run" / LATEST)
     assert ckpt.train_state["step"] == 20
