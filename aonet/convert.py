@@ -89,12 +89,16 @@ def aonet_to_onet_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tenso
     return out
 
 
+_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C  # first pickle of torch.save's legacy format
+
+
 def _damage(path: Path) -> str | None:
     """Why a .pt file is incomplete, judged from its structure without unpickling anything; None if it looks whole.
 
     The zip format (torch >= 1.6) must have its central directory and matching CRCs. The legacy format (ONet's
     release) starts with five pickles (magic number, protocol, system info, the object, storage keys), each of
-    which must run to its STOP opcode (`pickletools` only parses, it executes nothing).
+    which must run to its STOP opcode; any other file must be one complete pickle (`pickletools` only parses,
+    it executes nothing).
     """
     with path.open("rb") as f:
         head = f.read(4)
@@ -107,9 +111,11 @@ def _damage(path: Path) -> str | None:
         return f"CRC mismatch in {bad}" if bad is not None else None
     with path.open("rb") as f:
         try:
-            for _ in range(5):
-                for _op in pickletools.genops(f):
-                    pass
+            first = [arg for _op, arg, _pos in pickletools.genops(f)]
+            if _LEGACY_MAGIC in first:  # torch's legacy format: four more pickles follow
+                for _ in range(4):
+                    for _op in pickletools.genops(f):
+                        pass
         except Exception as exc:  # ValueError("pickle exhausted before seeing STOP"), truncated arguments, ...
             return f"its pickled header ends early at byte {f.tell()} of {path.stat().st_size} ({exc})"
     return None
