@@ -28,6 +28,11 @@ _EXPORTS = {
 
 __all__ = list(_EXPORTS)
 
+if "torch" not in __import__("sys").modules:  # the OpenMP wait policy must be in the environment before torch loads
+    from aonet import threads as _threads
+
+    _threads.configure_process()
+
 
 def __getattr__(name: str) -> Any:
     if name in _EXPORTS:

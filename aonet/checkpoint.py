@@ -129,20 +129,40 @@ def load_model(path: str | os.PathLike, device: str | torch.device | None = None
         FileNotFoundError: no such run directory / file.
         AonetError: the file is not a valid checkpoint or does not match its config.
     """
-    from aonet.models import build_model
-
     path = Path(path)
     weights = _resolve_weights(path)
     tensors, meta = _read_safetensors(weights)
     cfg = _config_from_meta(meta, weights) if "config" in meta else read_config(path)  # the file's own first
     cfg.model.pretrained = None  # weights come from the file
-    model = build_model(cfg.model)
-    try:
-        model.load_state_dict(_model_tensors(tensors), strict=True)
-    except RuntimeError as exc:
-        raise AonetError(f"{weights}: weights do not match the saved config: {exc}") from None
+    model = build_loaded_model(cfg.model, _model_tensors(tensors), name=str(weights))
     model.eval()
     return model.to(device) if device is not None else model
+
+
+def build_loaded_model(cfg: ModelConfig, state: dict[str, torch.Tensor], *, name: str = "weights"):
+    """An OccupancyNetwork of `cfg` holding exactly `state`, without initialising weights that `state` replaces.
+
+    The modules are built on the meta device (no memory, no random init: ~0.3 s saved for the full-size model),
+    the loaded tensors are assigned in place of the meta ones (`load_state_dict(assign=True)`, strict), and the
+    non-persistent buffers (the encoder's ImageNet mean/std) are recreated. Same state dict and outputs as
+    `build_model(cfg)` followed by `load_state_dict(state)` (tests/test_threads.py checks it).
+
+    Raises:
+        AonetError: `state` does not match `cfg` (missing / unexpected keys, wrong shapes), naming `name`.
+    """
+    from aonet.models import build_model
+
+    with torch.device("meta"):
+        model = build_model(cfg)
+    try:
+        model.load_state_dict(state, strict=True, assign=True)
+    except RuntimeError as exc:
+        raise AonetError(f"{name}: weights do not match the saved config: {exc}") from None
+    model.encoder.reset_constants()
+    left = [k for k, t in [*model.named_parameters(), *model.named_buffers()] if t.is_meta]
+    if left:  # a tensor that is neither in the state dict nor recreated above
+        raise AonetError(f"{name}: weights do not cover {', '.join(left)}")
+    return model
 
 
 # ------------------------------------------------------------------------------------------- training state

@@ -210,6 +210,10 @@ def build_demo(
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     import gradio as gr
 
+    from aonet import threads
+
+    threads.split_cores(concurrency)  # concurrent requests share the cores (each runs torch's intra-op threads)
+
     from aonet.errors import AonetError
     from aonet.images import IMAGE_SUFFIXES, open_image
     from aonet.reconstruct import export_mesh

@@ -19,6 +19,7 @@ from typing import Any, Literal
 import torch
 import trimesh
 
+from aonet import threads
 from aonet.device import select_device, synchronize
 from aonet.errors import AonetError
 from aonet.extract import ExtractOptions
@@ -311,6 +312,8 @@ class Reconstructor:
         Returns:
             one Reconstruction (or, with errors="return", an AonetError) per input, in order.
         """
+        if self.device.type == "cpu":
+            threads.adapt()  # thread count for the cores other processes leave free now (aonet.threads)
         n = len(images)
         categories = list(categories) if categories is not None else [None] * n
         names = list(names) if names is not None else [None] * n

@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from aonet import threads
 from aonet.checkpoint import (
     CONFIG_FILE,
     MODEL_FILE,
@@ -468,6 +469,8 @@ def train(
         torch.cuda.set_device(device)
     if tc.amp == "fp16" and device.type != "cuda":
         raise AonetError(f"train.amp=fp16 needs CUDA (device is {device.type}); use train.amp=bf16 or none")
+    if device.type == "cpu":
+        threads.split_cores(int(os.environ.get("LOCAL_WORLD_SIZE", "1")))  # DDP ranks on one machine share it
     if device.type == "cpu" and keep_freed_memory():  # large activations reuse heap pages (see its docstring)
         log.debug("aonet: glibc malloc tuned to keep freed memory")
     own_group = False
@@ -540,7 +543,7 @@ def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *
     workers = cfg.data.workers
     loader_kw: dict[str, Any] = dict(num_workers=workers, pin_memory=device.type == "cuda")
     if workers > 0:
-        loader_kw["prefetch_factor"] = 4
+        loader_kw.update(prefetch_factor=4, worker_init_fn=threads.worker_init)  # one thread per worker
     sampler = StepBatchSampler(len(train_ds), tc.batch_size, tc.seed, start_step, tc.max_steps, rank, world)
     loader = DataLoader(_TrainItems(train_ds), batch_sampler=sampler, **loader_kw)
     val_indices = list(range(rank, len(val_ds), world))
@@ -624,6 +627,8 @@ def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *
     last_val_step: int | None = None
     try:
         for batch in loader:
+            if device.type == "cpu":
+                threads.adapt()  # per step: threads for the cores other processes leave free (aonet.threads)
             images = batch["image"].to(device, non_blocking=True)
             if channels_last:
                 images = images.contiguous(memory_format=torch.channels_last)

@@ -28,7 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
         if hasattr(module, "register"):
             module.register(subparsers)
     for command in subparsers.choices.values():  # options every command takes
-        command.add_argument("--threads", type=int, help="torch CPU threads per process (default: torch's choice)")
+        command.add_argument("--threads", type=int,
+                             help="torch CPU threads per process (default: adapted to the cores other processes "
+                                  "leave free; see aonet.threads)")
     return parser
 
 
@@ -42,10 +44,13 @@ def main(argv: list[str] | None = None) -> int:
     from aonet.log import setup_logging
 
     setup_logging()
-    if args.threads:
-        import torch
+    from aonet import threads  # thread and wait policy: before anything loads torch (libgomp reads it once)
 
-        torch.set_num_threads(args.threads)
+    if args.threads is not None and args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
+    threads.configure_process(args.threads)
+    if args.threads:
+        threads.set_threads(args.threads)
 
     try:
         return int(args.func(args) or 0)

@@ -1,8 +1,10 @@
 """ResNet-18 image encoder (ONet's `Resnet18`) with self-attention after any subset of layers 1-4.
 
 Input: (B, 3, H, W) RGB float in [0, 1]; ImageNet normalisation happens inside. Output: code c (B, c_dim).
-The backbone is torchvision's ResNet (fc removed), stored as `features` so ONet and torchvision state dicts
-load under their own key names. With `width=64, blocks=(2, 2, 2, 2)` it is exactly ResNet-18.
+The backbone (fc removed) is stored as `features` with torchvision's ResNet module names and parameter shapes, so
+ONet and torchvision state dicts load under their own key names; with `width=64, blocks=(2, 2, 2, 2)` it is exactly
+torchvision's resnet18, built and initialised in the same order (same weights for the same seed). It is defined
+here rather than imported: importing torchvision costs ~1 s of every cold start (it pulls in torch._dynamo).
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ from typing import Literal
 
 import torch
 from torch import nn
-from torchvision.models.resnet import BasicBlock, ResNet, resnet18
 
 from aonet.errors import AonetError
 from aonet.models.attention import SelfAttention2d
@@ -21,26 +22,78 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-def _backbone(width: int, blocks: Sequence[int]) -> ResNet:
-    """torchvision ResNet with BasicBlocks; (64, (2,2,2,2)) is torchvision's resnet18 itself."""
-    if width == 64 and tuple(blocks) == (2, 2, 2, 2):
-        net = resnet18(weights=None)
-    else:
-        net = ResNet(BasicBlock, list(blocks))
-        net.inplanes = width
-        net.conv1 = nn.Conv2d(3, width, kernel_size=7, stride=2, padding=3, bias=False)
-        net.bn1 = nn.BatchNorm2d(width)
-        for i in range(4):
-            stride = 1 if i == 0 else 2
-            setattr(net, f"layer{i + 1}", net._make_layer(BasicBlock, width * 2**i, blocks[i], stride=stride))
-        for m in net.modules():  # torchvision's initialisation, re-applied to the rebuilt layers
+class BasicBlock(nn.Module):
+    """torchvision's ResNet BasicBlock: relu(bn2(conv2(relu(bn1(conv1(x))))) + shortcut(x)), 3x3 convolutions."""
+
+    expansion = 1
+
+    def __init__(self, inplanes: int, planes: int, stride: int = 1, downsample: nn.Module | None = None):
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, kernel_size=3, stride=stride, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(planes, planes, kernel_size=3, stride=1, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.downsample = downsample
+        self.stride = stride
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, inplanes, H, W) -> (B, planes, H / stride, W / stride)."""
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + identity)
+
+
+class ResNet(nn.Module):
+    """torchvision's ResNet with BasicBlocks (stem conv 7x7/2 + max-pool, four layers, average pool), its fc
+    replaced by the identity. Layer i has `width * 2**(i-1)` channels; features are (B, 8 * width).
+
+    Construction and initialisation follow torchvision's order (its throw-away 1000-way fc included), so a seeded
+    build gives torchvision's weights; under `torch.device("meta")` nothing is initialised at all.
+    """
+
+    def __init__(self, blocks: Sequence[int] = (2, 2, 2, 2), width: int = 64):
+        super().__init__()
+        self.inplanes = width
+        self.conv1 = nn.Conv2d(3, width, kernel_size=7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
+        self.layer1 = self._make_layer(width, blocks[0])
+        self.layer2 = self._make_layer(width * 2, blocks[1], stride=2)
+        self.layer3 = self._make_layer(width * 4, blocks[2], stride=2)
+        self.layer4 = self._make_layer(width * 8, blocks[3], stride=2)
+        self.avgpool = nn.AdaptiveAvgPool2d((1, 1))
+        self.fc: nn.Module = nn.Linear(width * 8, 1000)  # as torchvision (same random stream), then dropped
+        for m in self.modules() if not self.conv1.weight.is_meta else ():  # meta: normal_ would load torch._dynamo
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
             elif isinstance(m, nn.BatchNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
-    net.fc = nn.Identity()
-    return net
+                nn.init.constant_(m.weight, 1)
+                nn.init.constant_(m.bias, 0)
+        self.fc = nn.Identity()
+
+    def _make_layer(self, planes: int, n_blocks: int, stride: int = 1) -> nn.Sequential:
+        downsample = None
+        if stride != 1 or self.inplanes != planes:
+            downsample = nn.Sequential(nn.Conv2d(self.inplanes, planes, kernel_size=1, stride=stride, bias=False),
+                                       nn.BatchNorm2d(planes))
+        layers = [BasicBlock(self.inplanes, planes, stride, downsample)]
+        self.inplanes = planes
+        layers += [BasicBlock(planes, planes) for _ in range(1, n_blocks)]
+        return nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) normalised images -> (B, 8 * width) features."""
+        x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return self.fc(torch.flatten(self.avgpool(x), 1))
+
+
+def _backbone(width: int, blocks: Sequence[int]) -> ResNet:
+    """ResNet with BasicBlocks; (64, (2,2,2,2)) is torchvision's resnet18 (fc removed)."""
+    return ResNet(tuple(blocks), width)
 
 
 class ResNetEncoder(nn.Module):
@@ -76,8 +129,16 @@ class ResNetEncoder(nn.Module):
                 for i in layers
             }
         )
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("mean", torch.empty(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.empty(1, 3, 1, 1), persistent=False)
+        self.reset_constants()
+
+    def reset_constants(self) -> None:
+        """(Re)write the non-persistent ImageNet mean/std buffers (not in state dicts: after a meta-device build
+        and `load_state_dict(assign=True)` they must be recreated on a real device)."""
+        device = self.mean.device if self.mean.device.type != "meta" else torch.device("cpu")
+        self.mean = torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1)
+        self.std = torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1)
 
     @property
     def attention_layers(self) -> tuple[int, ...]:

@@ -1,0 +1,225 @@
+"""The thread and wait policy (aonet.threads) and the cold-start model path (own ResNet-18, meta-device loading)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from aonet import threads
+from aonet.errors import AonetError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def stat_text(busy: int, idle: int) -> str:
+    """A /proc/stat with `busy` ticks split over user/system/softirq/steal and `idle` idle ticks."""
+    user, system, softirq = busy // 2, busy // 4, busy // 8
+    steal = busy - user - system - softirq
+    return (f"cpu  {user} 0 {system} {idle} 0 0 {softirq} {steal} 0 0\n"
+            f"cpu0 1 2 3 4 5 6 7 8 0 0\nintr 1 2\nprocs_running 3\n")
+
+
+# ---------------------------------------------------------------------------------------- wait policy (env)
+
+
+def test_environment_bounded_spin_unless_user_or_too_late():
+    env: dict[str, str] = {}
+    assert threads.configure_environment(env, modules={}) == "bounded spin (GOMP_SPINCOUNT=10000)"
+    assert env == {"GOMP_SPINCOUNT": "10000"}
+    for name in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME"):  # the user's choice is kept
+        env = {name: "PASSIVE"}
+        assert threads.configure_environment(env, modules={}) == f"user's {name}=PASSIVE"
+        assert env == {name: "PASSIVE"}
+    env = {}
+    assert threads.configure_environment(env, modules={"torch": object()}).startswith("too late")
+    assert env == {}
+    env = {"AONET_THREADS": "off"}
+    assert threads.configure_environment(env, modules={}) == "off" and "GOMP_SPINCOUNT" not in env
+
+
+def test_cli_sets_the_policy_before_torch_loads():
+    """In fresh processes: GOMP_SPINCOUNT is in the environment at the moment torch is imported (CLI), a user's
+    OMP_WAIT_POLICY is left alone, --threads is applied and logged, and the model path never imports torchvision."""
+    probe = (
+        "import os, sys\n"
+        "seen = []\n"
+        "class Spy:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'torch' and not seen: seen.append(os.environ.get('GOMP_SPINCOUNT'))\n"
+        "sys.meta_path.insert(0, Spy())\n"
+        "from aonet.cli import main\n"
+        "rc = main(sys.argv[1:])\n"
+        "import torch\n"
+        "print('RESULT', seen[0], torch.get_num_threads(), 'torchvision' in sys.modules, rc)\n"
+    )
+    drop = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME", "AONET_THREADS")
+    base = {k: v for k, v in os.environ.items() if k not in drop}
+    base["PYTHONPATH"] = str(REPO)
+    out = subprocess.run([sys.executable, "-c", probe, "info", "--preset", "tiny", "--threads", "1"], env=base,
+                         capture_output=True, text=True, timeout=120)
+    assert "RESULT 10000 1 False 0" in out.stdout, out.stdout + out.stderr
+    assert "aonet: fixed by --threads/AONET_THREADS: 1 thread, bounded spin (GOMP_SPINCOUNT=10000)" in out.stderr
+    out = subprocess.run([sys.executable, "-c", probe, "info", "--preset", "tiny"],
+                         env={**base, "OMP_WAIT_POLICY": "PASSIVE"}, capture_output=True, text=True, timeout=120)
+    assert "RESULT None" in out.stdout, out.stdout + out.stderr
+
+
+# ---------------------------------------------------------------------------------------- free cores
+
+
+def test_free_cores_from_proc_stat():
+    b0, _ = threads.parse_cpu_ticks(stat_text(1000, 5000))
+    b1, _ = threads.parse_cpu_ticks(stat_text(1150, 5050))
+    assert b1 - b0 == 150  # user + system + softirq + steal, not idle
+    # 1.5 cores busy for 1 s, 0.5 of them ours: other processes hold 1 core of 2
+    assert threads.free_cores(150, 0.5, 1.0, ncpu=2) == pytest.approx(1.0)
+    assert threads.free_cores(60, 0.5, 1.0, ncpu=2) == pytest.approx(1.9)
+    assert threads.free_cores(500, 0.0, 1.0, ncpu=2) == 0.0  # clamped
+    assert threads.free_cores(0, 0.3, 1.0, ncpu=4) == 4.0  # own time above the total (tick rounding): clamped
+    assert [threads.threads_for(f, 4) for f in (0.0, 0.4, 0.6, 1.5, 3.9, 9.0)] == [1, 1, 1, 2, 4, 4]
+    with pytest.raises(ValueError):
+        threads.parse_cpu_ticks("intr 1\n")
+
+
+class FakeTorch:
+    """torch.get_num_threads / set_num_threads stand-ins (a 4-CPU machine on any test host)."""
+
+    def __init__(self, monkeypatch, n: int):
+        self.n, self.calls = n, []
+        monkeypatch.setattr(torch, "get_num_threads", lambda: self.n)
+        monkeypatch.setattr(torch, "set_num_threads", self.set)
+
+    def set(self, n: int) -> None:
+        self.calls.append(n)
+        self.n = n
+
+
+def test_policy_down_at_once_up_after_two_samples(monkeypatch):
+    fake = FakeTorch(monkeypatch, 4)
+    seq = [(0, 0, 0),      # (wall s, own CPU s, all-CPU busy ticks); each interval is 1 s:
+           (1, 1, 400),    # 4 busy, 1 ours -> 3 others -> 1 free -> 1 thread at once
+           (2, 2, 500),    # 1 busy, 1 ours -> 4 free -> pending
+           (3, 3, 700),    # 2 busy, 1 ours -> 3 free: second higher sample -> raise to min(4, 3) = 3
+           (4, 4, 900),    # 3 free: stays
+           (5, 5, 1000),   # 4 free: pending only
+           (5.1, 5, 1000)]  # 0.1 s later: too soon to sample, nothing changes
+    walls, stats, cur = iter(w for w, _, _ in seq), iter(seq), {}
+
+    def read_stat():
+        _, cur["cpu"], busy = next(stats)
+        return stat_text(busy, 10**6)
+
+    p = threads.ThreadPolicy(read_stat=read_stat, clock=lambda: next(walls), cpu_time=lambda: cur["cpu"], hz=100.0)
+    p.ncpu = p.limit = 4
+    assert [p.adapt({}) for _ in seq] == [4, 1, 1, 3, 3, 3, 3]
+    assert fake.calls == [1, 3] and p.source == "auto"
+
+
+def test_explicit_settings_win(monkeypatch):
+    busy = iter(range(0, 10**6, 400))  # every interval: all 4 CPUs busy with other work
+    walls = iter(range(10**6))
+
+    def policy(n: int, env: dict[str, str]) -> tuple[threads.ThreadPolicy, FakeTorch]:
+        fake = FakeTorch(monkeypatch, n)
+        p = threads.ThreadPolicy(read_stat=lambda: stat_text(next(busy), 0), clock=lambda: next(walls),
+                                 cpu_time=lambda: 0.0, hz=100.0)
+        p.ncpu = p.limit = 4
+        for _ in range(3):
+            p.adapt(env)
+        return p, fake
+
+    p, fake = policy(4, {"OMP_NUM_THREADS": "3"})
+    assert (p.source, fake.calls) == ("OMP_NUM_THREADS", [])
+    p, fake = policy(4, {"AONET_THREADS": "2"})
+    assert (p.source, fake.n, fake.calls) == ("--threads/AONET_THREADS", 2, [2])
+    p, fake = policy(4, {"AONET_THREADS": "off"})
+    assert (p.source, fake.calls) == ("off", [])
+    p, fake = policy(3, {})  # torch already set to 3 (not OpenMP's one per CPU) before aonet looked
+    assert (p.source, fake.calls) == ("torch.set_num_threads", [])
+    p, fake = policy(4, {})  # auto: the load drives it down to 1 ...
+    assert (p.source, fake.n) == ("auto", 1)
+    torch.set_num_threads(3)  # ... until the user sets a count: theirs wins from then on
+    fake.calls.clear()
+    assert [p.adapt({}) for _ in range(3)] == [3, 3, 3] and fake.calls == [] and p.source == "torch.set_num_threads"
+    p.fix(2, "--threads/AONET_THREADS")
+    assert fake.n == 2 and p.adapt({}) == 2
+
+
+def test_split_cores_caps_auto_only(monkeypatch):
+    fake = FakeTorch(monkeypatch, 4)
+    p = threads.ThreadPolicy(read_stat=lambda: None)
+    p.ncpu = p.limit = 4
+    p.adapt({})
+    p.cap(2)
+    assert fake.n == 2 and p.adapt({}) == 2
+    p.fix(3, "--threads/AONET_THREADS")
+    p.cap(1)
+    assert fake.n == 3
+
+
+class _Items(torch.utils.data.Dataset):
+    def __len__(self) -> int:
+        return 2
+
+    def __getitem__(self, i: int) -> tuple[int, str]:
+        return torch.get_num_threads(), threads.policy().source
+
+
+def test_dataloader_workers_get_one_thread():
+    loader = torch.utils.data.DataLoader(_Items(), batch_size=None, num_workers=1, worker_init_fn=threads.worker_init)
+    assert [tuple(x) for x in loader] == [(1, "dataloader worker")] * 2
+
+
+# ---------------------------------------------------------------------------------------- cold-start model path
+
+
+def test_resnet18_is_torchvisions():
+    """Same keys, shapes, seeded initial weights and outputs as torchvision's resnet18 (fc removed)."""
+    tv_models = pytest.importorskip("torchvision.models")
+    from aonet.models.encoder import ResNet
+
+    torch.manual_seed(0)
+    tv = tv_models.resnet18(weights=None)
+    tv.fc = torch.nn.Identity()
+    torch.manual_seed(0)
+    ours = ResNet()
+    a, b = tv.state_dict(), ours.state_dict()
+    assert list(a) == list(b)
+    assert all(a[k].shape == b[k].shape and torch.equal(a[k], b[k]) for k in a)
+    torch.manual_seed(1)
+    for t in a.values():  # trained-looking weights and BN statistics
+        if t.is_floating_point():
+            t.copy_(torch.randn_like(t) * 0.1 + (1.0 if t.ndim == 1 else 0.0))
+    ours.load_state_dict(a)
+    tv.eval(), ours.eval()
+    x = torch.rand(2, 3, 64, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(ours(x), tv(x), rtol=0, atol=0)
+
+
+def test_meta_device_load_equals_normal_build(tmp_path):
+    import aonet
+    from aonet.checkpoint import build_loaded_model
+
+    torch.manual_seed(0)
+    model = aonet.build_model("tiny+attn12")
+    for name, t in model.state_dict().items():
+        if t.is_floating_point() and "running" in name:
+            t.copy_(torch.rand_like(t) + 0.5)
+    model.eval()
+    aonet.save_model(model, tmp_path / "run")
+    loaded = aonet.load_model(tmp_path / "run")
+    a, b = model.state_dict(), loaded.state_dict()
+    assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a)
+    assert not any(t.is_meta for t in [*loaded.parameters(), *loaded.buffers()])
+    assert torch.equal(loaded.encoder.mean, model.encoder.mean) and torch.equal(loaded.encoder.std, model.encoder.std)
+    images, points = torch.rand(2, 3, 64, 64), torch.rand(2, 100, 3) - 0.5
+    with torch.no_grad():
+        assert torch.equal(loaded(points, images), model(points, images))
+    state = dict(a)
+    state.pop("decoder.fc_out.bias")
+    with pytest.raises(AonetError, match="do not match"):
+        build_loaded_model(model.config, state, name="x.safetensors")
