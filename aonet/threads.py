@@ -171,6 +171,7 @@ class ThreadPolicy:
         self._last: tuple[float, float, int] | None = None  # (wall, own cpu, busy ticks) at the last sample
         self._set: int | None = None  # the count aonet last set (None: not yet looked at torch)
         self._pending: int | None = None  # a higher count seen once (raised on the second agreeing sample)
+        self._ours: set[int] = set()  # every count aonet has set (see adapt: threads that missed a change)
         self._logged = False
 
     # ---- explicit settings
@@ -182,7 +183,7 @@ class ThreadPolicy:
         with self._lock:
             self.source = source
             self._set = max(1, int(threads))
-            torch.set_num_threads(self._set)
+            self._apply(torch)
             self._log_once()
 
     def _log_once(self) -> None:
@@ -198,7 +199,11 @@ class ThreadPolicy:
             self.limit = max(1, int(limit))
             if self.source == "auto" and (self._set is None or self._set > self.limit):
                 self._set = self.limit
-                torch.set_num_threads(self._set)
+                self._apply(torch)
+
+    def _apply(self, torch) -> None:
+        self._ours.add(self._set)
+        torch.set_num_threads(self._set)
 
     def _first_look(self, torch_threads: int, environ: dict[str, str] | os._Environ) -> None:
         """Work out the source of the count torch has now (called once, under the lock)."""
@@ -227,15 +232,17 @@ class ThreadPolicy:
             if self._set is None:
                 self._first_look(current, environ)
                 if self._set != current and self.source != "off":
-                    torch.set_num_threads(self._set)  # AONET_THREADS=N, or auto capped by `limit`
+                    self._apply(torch)  # AONET_THREADS=N, or auto capped by `limit`
                     current = self._set
             elif current != self._set and self.source != "off":
-                self.source = "torch.set_num_threads"  # changed by someone else since: theirs wins from now on
-                self._set = current
+                # torch's count is per calling thread (OpenMP), so a count aonet set before is a thread that missed
+                # a later change; any other count was set by someone else since: theirs wins from now on
+                if not (self.source == "auto" and current in self._ours):
+                    self.source, self._set = "torch.set_num_threads", current
             if self.source == "auto":
                 self._sample()
                 if self._set != current:
-                    torch.set_num_threads(self._set)
+                    self._apply(torch)
             self._log_once()
             return current if self.source == "off" else self._set
 

@@ -1,5 +1,6 @@
 """Shared fixtures."""
 
+import aonet  # noqa: F401  # isort: skip  (first: sets the OpenMP wait policy before torch loads)
 import pytest
 import torch
 
