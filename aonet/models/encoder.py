@@ -66,13 +66,20 @@ class ResNet(nn.Module):
         self.layer4 = self._make_layer(width * 8, blocks[3], stride=2)
         self.avgpool = nn.AdaptiveAvgPool2d((1, 1))
         self.fc: nn.Module = nn.Linear(width * 8, 1000)  # as torchvision (same random stream), then dropped
-        for m in self.modules() if not self.conv1.weight.is_meta else ():  # meta: normal_ would load torch._dynamo
+        self.init_weights()
+        self.fc = nn.Identity()
+
+    def init_weights(self) -> None:
+        """torchvision's initialisation: Kaiming-normal convolutions (fan out), BatchNorm weight 1 and bias 0.
+        Skipped on the meta device (nothing to initialise; its normal_ would import torch._dynamo)."""
+        if self.conv1.weight.is_meta:
+            return
+        for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.constant_(m.weight, 1)
                 nn.init.constant_(m.bias, 0)
-        self.fc = nn.Identity()
 
     def _make_layer(self, planes: int, n_blocks: int, stride: int = 1) -> nn.Sequential:
         downsample = None
@@ -92,8 +99,17 @@ class ResNet(nn.Module):
 
 
 def _backbone(width: int, blocks: Sequence[int]) -> ResNet:
-    """ResNet with BasicBlocks; (64, (2,2,2,2)) is torchvision's resnet18 (fc removed)."""
-    return ResNet(tuple(blocks), width)
+    """ResNet with BasicBlocks; (64, (2,2,2,2)) is torchvision's resnet18 (fc removed). Other widths are rebuilt
+    from a 64-wide one, as aonet always built them, so that a seed gives the same weights as before."""
+    net = ResNet(tuple(blocks), 64)
+    if width != 64:
+        net.inplanes = width
+        net.conv1 = nn.Conv2d(3, width, kernel_size=7, stride=2, padding=3, bias=False)
+        net.bn1 = nn.BatchNorm2d(width)
+        for i in range(4):
+            setattr(net, f"layer{i + 1}", net._make_layer(width * 2**i, blocks[i], stride=1 if i == 0 else 2))
+        net.init_weights()
+    return net
 
 
 class ResNetEncoder(nn.Module):
