@@ -3,10 +3,10 @@
 Cause (measured, BENCHMARKS.md "Contention"): torch's CPU kernels run in libgomp (GNU OpenMP) parallel regions, and
 after each region libgomp's worker threads spin for GOMP_SPINCOUNT iterations (default 300,000, a few ms) before they
 sleep. aonet runs thousands of short regions (4,096-point decoder chunks x layers), so while another process holds a
-core the spinning workers fight it and every region waits for a descheduled thread: the decoder on 100k points went
-from 1.4 s to 10.6 s beside one busy loop. OMP_WAIT_POLICY=PASSIVE (no spinning) holds it but wakes sleeping workers
-through the kernel at every region; a *bounded* spin (GOMP_SPINCOUNT=10000, ~30x shorter) keeps the idle speed and
-most of the PASSIVE benefit. Two levers, because they act at different times:
+core the spinning workers fight it and every region waits for a descheduled thread: the decoder on 100k points took
+10.6 s beside one busy loop with the default spin, 4.1 s with OMP_WAIT_POLICY=PASSIVE (no spinning: every region
+wakes sleeping workers through the kernel) and 2.2 s with a *bounded* spin, GOMP_SPINCOUNT=10000 (1.4 s without the
+busy loop; 1,000 and 100,000 were slower both ways). Two levers, because they act at different times:
 
 1. `configure_environment()` — before torch loads (libgomp reads its variables once, when it is loaded): sets
    GOMP_SPINCOUNT=10000 unless the user set OMP_WAIT_POLICY, GOMP_SPINCOUNT or KMP_BLOCKTIME (Intel OpenMP) themselves.
