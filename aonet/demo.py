@@ -341,6 +341,10 @@ def _build_app(reconstructor: Any, *, compare: Any | None, labels: tuple[str | N
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
     import gradio as gr
 
+    from aonet import threads
+
+    threads.split_cores(concurrency)  # concurrent requests share the cores (each runs torch's intra-op threads)
+
     from aonet.errors import AonetError
     from aonet.images import open_image
     from aonet.reconstruct import export_mesh

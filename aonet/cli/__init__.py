@@ -30,7 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
             module.register(subparsers)
     for command in subparsers.choices.values():  # options every command takes
         command.add_argument("--threads", type=positive_int,
-                             help="torch CPU threads per process (default: torch's choice)")
+                             help="torch CPU threads per process (default: adapted to the cores other processes "
+                                  "leave free; see aonet.threads)")
     return parser
 
 
@@ -44,10 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     from aonet.log import setup_logging
 
     setup_logging()
-    if args.threads:
-        import torch
+    from aonet import threads  # thread and wait policy: before anything loads torch (libgomp reads it once)
 
-        torch.set_num_threads(args.threads)
+    threads.configure_process(args.threads)
+    if args.threads:
+        threads.set_threads(args.threads)
 
     try:
         return int(args.func(args) or 0)
