@@ -107,6 +107,7 @@ def write_report(
     tables: dict[str, str],
     grids: Sequence[str | os.PathLike],
     extra: Sequence[str] = (),
+    warnings: Sequence[str] = (),
 ) -> tuple[Path, Path]:
     """Write report.md and report.html into `out_dir`.
 
@@ -115,13 +116,14 @@ def write_report(
         tables: section title -> a Markdown table (e.g. `aonet.evaluate.format_table` output).
         grids: PNG paths (shown with paths relative to out_dir).
         extra: paragraphs after the tables.
+        warnings: paragraphs shown first and marked "Warning" (e.g. a degraded result).
 
     Returns:
         (report.md, report.html) paths.
     """
     out = Path(out_dir)
     rel = [os.path.relpath(g, out) for g in grids]
-    md = [f"# {title}", "", *[p + "\n" for p in intro]]
+    md = [f"# {title}", "", *[f"> **Warning:** {w}\n" for w in warnings], *[p + "\n" for p in intro]]
     for name, table in tables.items():
         md += [f"## {name}", "", table, ""]
     md += [*[p + "\n" for p in extra], "## Reconstructions", "",
@@ -132,7 +134,9 @@ def write_report(
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
              "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:3px 6px;text-align:right}td:first-child{text-align:left}"
-             "img{display:block;margin:6px 0}</style></head><body>", f"<h1>{html.escape(title)}</h1>"]
+             "img{display:block;margin:6px 0}.warning{background:#fff3cd;border:1px solid #e0b000;padding:6px}"
+             "</style></head><body>", f"<h1>{html.escape(title)}</h1>"]
+    parts += [f"<p class='warning'><strong>Warning:</strong> {html.escape(w)}</p>" for w in warnings]
     parts += [f"<p>{html.escape(p)}</p>" for p in intro]
     for name, table in tables.items():
         parts += [f"<h2>{html.escape(name)}</h2>", _md_table_to_html(table)]

@@ -103,7 +103,10 @@ def register_quickstart(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="quickstart", help="output folder (default: ./quickstart)")
     p.add_argument("--fast", action="store_true", help="a seconds-long smoke run (meaningless numbers)")
-    p.add_argument("--train-seconds", type=float, help="time limit per model (default 240)")
+    p.add_argument("--steps", type=int, help="training steps per model (default: QuickstartSettings.max_steps)")
+    p.add_argument("--train-seconds", type=float,
+                   help="safety time limit per model in seconds, 0 = none (default 1800); a model it stops trains "
+                        "fewer steps and the log and report say its result is degraded")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_quickstart_cmd)
 
@@ -111,10 +114,17 @@ def register_quickstart(subparsers: argparse._SubParsersAction) -> None:
 def run_quickstart_cmd(args: argparse.Namespace) -> int:
     import dataclasses
 
+    from aonet.errors import AonetError
     from aonet.quickstart import FAST, QuickstartSettings, run_quickstart
 
     settings = FAST if args.fast else QuickstartSettings()
+    if args.steps is not None:
+        if args.steps < 1:
+            raise AonetError(f"--steps must be >= 1, got {args.steps}")
+        settings = dataclasses.replace(settings, max_steps=args.steps)
     if args.train_seconds is not None:
+        if not args.train_seconds >= 0:
+            raise AonetError(f"--train-seconds must be >= 0 (0 = no limit), got {args.train_seconds}")
         settings = dataclasses.replace(settings, train_seconds=args.train_seconds)
     page = run_quickstart(args.out, settings, progress=not args.no_progress)
     print(f"report: {page}")
