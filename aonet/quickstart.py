@@ -101,7 +101,7 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
         trained = _read_summary(run)
         retrain = trained is None or trained["step"] < s.max_steps  # new, or stopped short by an earlier run
         if retrain:
-            limit = f"safety limit {s.train_seconds:.0f} s" if s.train_seconds > 0 else "no time limit"
+            limit = f"safety limit {s.train_seconds:g} s" if s.train_seconds > 0 else "no time limit"
             stage(f"training '{variant}' for {s.max_steps} steps ({limit}) -> {run}")
             train(cfg, run, resume=True, progress=progress)
             trained = _read_summary(run)
@@ -110,8 +110,8 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
             stage(f"'{variant}' already trained ({trained['step']} steps) in {run}")
         label = "no attention" if variant == "none" else f"attention ({variant})"
         if trained["step"] < s.max_steps:
-            warning = (f"'{label}' trained only {trained['step']} of its {s.max_steps} steps: the {s.train_seconds:.0f} s "
-                       f"safety limit stopped it (a busy machine?), so its result is degraded and not the demo's. "
+            warning = (f"'{label}' trained only {trained['step']} of its {s.max_steps} steps: the {s.train_seconds:g} s "
+                       f"safety limit stopped it (a busy or slow machine), so its result is degraded and not the demo's. "
                        f"Run the same command again to finish its training, or raise --train-seconds.")
             log.warning(f"aonet quickstart: WARNING: {warning}")
             warnings.append(warning)
@@ -131,7 +131,7 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
     grids = write_shape_grids(out / "grids", data, shapes, gens)
     intro = [
         "A first look at aonet on a procedural data set (`aonet quickstart`): a small ONet with and without "
-        "self-attention in its encoder, trained for a few minutes on a CPU. The numbers say the pipeline works; "
+        "self-attention in its encoder, each trained for a fixed number of steps (minutes on a CPU). The numbers say the pipeline works; "
         "they are not the paper's (which trains full-size models for days on real ShapeNet).",
         f"Data: {len(s.categories)} categories ({', '.join(s.categories)}), {s.shapes_per_category} shapes each, "
         f"{s.n_views} views at {s.img_size} px, split 70/10/20. Built in {out / 'data'}.",
