@@ -8,6 +8,7 @@ import argparse
 from aonet.cli.args import (
     check_lattice,
     comma_list,
+    float_range,
     non_negative_int,
     positive_float,
     positive_int,
@@ -120,7 +121,11 @@ def register_quickstart(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="quickstart", help="output folder (default: ./quickstart)")
     p.add_argument("--fast", action="store_true", help="a seconds-long smoke run (meaningless numbers)")
-    p.add_argument("--train-seconds", type=positive_float, help="time limit per model (default 240)")
+    p.add_argument("--steps", type=positive_int,
+                   help="training steps per model (default: QuickstartSettings.max_steps)")
+    p.add_argument("--train-seconds", type=float_range(0.0),
+                   help="safety time limit per model in seconds, 0 = none (default 1800); a model it stops trains "
+                        "fewer steps and the log and report say its result is degraded")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_quickstart_cmd)
 
@@ -131,6 +136,8 @@ def run_quickstart_cmd(args: argparse.Namespace) -> int:
     from aonet.quickstart import FAST, QuickstartSettings, run_quickstart
 
     settings = FAST if args.fast else QuickstartSettings()
+    if args.steps is not None:
+        settings = dataclasses.replace(settings, max_steps=args.steps)
     if args.train_seconds is not None:
         settings = dataclasses.replace(settings, train_seconds=args.train_seconds)
     page = run_quickstart(args.out, settings, progress=not args.no_progress)
