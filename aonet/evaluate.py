@@ -2,14 +2,17 @@
 
 `evaluate(meshes, data_root, split, out)` reads ``<meshes>/meshes/<synset>/<model>.off`` (ours or ONet's
 `generate.py` output), scores each shape with `aonet.metrics.eval_mesh` against its ``points.npz`` and
-``pointcloud.npz``, and writes ``per_shape.csv``, ``summary.json`` and ``table.md``. A missing or unreadable mesh
-counts as an empty prediction (ONet's worst-case values) and is named in the summary. `summarize` and
-`format_table` do the aggregation for any list of per-shape rows, so training and experiments can reuse them.
+``pointcloud.npz``, appends its row to ``per_shape.csv`` at once (so a rerun resumes after a kill), and at the end
+writes ``summary.json`` and ``table.md`` from the whole file. A missing mesh, or one that cannot be used as it is
+(unreadable, truncated, bad face indices, non-finite or out-of-range coordinates), counts as an empty prediction
+(ONet's worst-case values) and is named in the summary; bad ground truth is an error naming the file, or skipped
+and listed. `summarize` and `format_table` do the aggregation for any list of per-shape rows.
 """
 
 from __future__ import annotations
 
-import csv
+import hashlib
+import logging
 import math
 import os
 import time
@@ -18,18 +21,18 @@ from typing import Any
 
 import numpy as np
 
-from aonet.errors import AonetError
+from aonet.errors import AonetError, Interrupted
+from aonet.evalrows import ROW_FIELDS, RowLog, read_rows, write_rows
 from aonet.fileio import atomic_write_json, atomic_write_text
-from aonet.metrics import FSCORE_THRESHOLD
+from aonet.metrics import FSCORE_THRESHOLD, MAX_ABS_COORDINATE, coordinate_problem
+
+log = logging.getLogger(__name__)
+
+__all__ = ["METRICS", "ROW_FIELDS", "evaluate", "find_mesh", "format_table", "load_mesh", "read_rows", "summarize",
+           "write_rows"]
 
 METRICS = ("iou", "chamfer_l1", "chamfer_l1_x10", "normal_consistency", "fscore")
 """Metrics aggregated by `summarize` (all per shape; means over shapes)."""
-
-ROW_FIELDS = (
-    "synset", "category", "model", "empty", "missing", "unreadable", "iou", "chamfer_l1", "chamfer_l1_x10",
-    "normal_consistency", "fscore", "precision", "recall", "accuracy", "completeness", "vertices", "faces",
-    "seconds",
-)  # fmt: skip
 
 MESH_EXTENSIONS = (".off", ".ply", ".obj", ".stl", ".glb")
 
@@ -81,8 +84,9 @@ def summarize(
         {"categories": {synset: {"name", "n", "empty", "missing", metric: {"mean", "ci"}}},
          "mean": {metric: {"mean", "ci"}} (unweighted mean of category means, ONet's "mean" row),
          "instance_mean": {metric: {"mean", "ci"}}, "n_shapes", "n_categories", "n_empty", "n_missing",
-         "empty": ["synset/model", ...], "missing": [...], "unreadable": [...], "units": {...}, "confidence",
-         "bootstrap"}.
+         "empty": ["synset/model", ...], "missing": [...], "unreadable": [...] (every bad prediction),
+         "bad_predictions": {"synset/model": "<kind>: <detail>"}, "bad_prediction_kinds": {kind: count},
+         "units": {...}, "confidence", "bootstrap"}.
     """
     if category_names is None:
         from aonet.data.categories import NAMES
@@ -126,6 +130,10 @@ def summarize(
             _bootstrap_means(values, bootstrap, rng) if bootstrap and len(values) else None,
             confidence,
         )
+    bad = {f"{r['synset']}/{r['model']}": str(r["problem"]) for r in rows if r.get("problem")}
+    kinds: dict[str, int] = {}
+    for problem in bad.values():
+        kinds[problem.split(":", 1)[0]] = kinds.get(problem.split(":", 1)[0], 0) + 1
     return {
         "categories": categories,
         "mean": mean_row,
@@ -137,6 +145,8 @@ def summarize(
         "empty": [f"{r['synset']}/{r['model']}" for r in rows if r.get("empty")],
         "missing": [f"{r['synset']}/{r['model']}" for r in rows if r.get("missing")],
         "unreadable": [f"{r['synset']}/{r['model']}" for r in rows if r.get("unreadable")],
+        "bad_predictions": bad,
+        "bad_prediction_kinds": kinds,
         "confidence": confidence,
         "bootstrap": bootstrap,
         "units": {
@@ -193,8 +203,13 @@ def format_table(summary: dict[str, Any], *, title: str | None = None) -> str:
         f"Empty meshes (counted with IoU 0, Chamfer √3, NC −1, F 0): {summary['n_empty']}"
         + (f", of which missing files: {summary['n_missing']}" if summary.get("n_missing") else "")
         + (f", unreadable files: {len(summary['unreadable'])}" if summary.get("unreadable") else "")
+        + (" (" + ", ".join(f"{k}: {n}" for k, n in sorted(summary["bad_prediction_kinds"].items())) + ")"
+           if summary.get("bad_prediction_kinds") else "")
         + ".",
     ]
+    if summary.get("skipped_bad_gt"):
+        lines.append(f"Shapes skipped for bad ground truth (--skip-bad-gt; not in any mean): "
+                     f"{len(summary['skipped_bad_gt'])}.")
     return "\n".join(lines) + "\n"
 
 
@@ -210,21 +225,56 @@ def find_mesh(meshes_dir: str | os.PathLike, synset: str, model: str) -> Path | 
     return None
 
 
-def load_mesh(path: Path):
-    """Read a predicted mesh without processing (no merging, no reorientation); None if it has no triangles.
+def load_mesh(path: str | os.PathLike, data: bytes | None = None):
+    """Read a predicted mesh strictly, without processing (no merging, no reorientation); None if it has no faces.
 
-    Raises whatever the reader raises for a corrupt file."""
-    import trimesh
+    Args:
+        path: the mesh file; data: its bytes when already read.
 
-    from aonet.generate import read_off
+    Raises:
+        aonet.meshfile.MeshFileError: unreadable, truncated, bad face index, non-finite coordinates, or a
+            coordinate beyond `aonet.metrics.MAX_ABS_COORDINATE` ("out_of_range"); `.kind` names which.
+    """
+    from aonet.meshfile import check_coordinates, read_mesh
 
-    if path.suffix.lower() == ".off":
-        mesh = read_off(path)
-    else:
-        mesh = trimesh.load(path, force="mesh", process=False)
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        return None
-    return mesh
+    mesh = read_mesh(path, data)
+    check_coordinates(mesh, MAX_ABS_COORDINATE, path)
+    return mesh if len(mesh.faces) else None
+
+
+def check_options(n_samples: int, fscore_threshold: float) -> None:
+    """Refuse settings that would give numbers without meaning (naming the `aonet eval` option).
+
+    Raises:
+        AonetError: n_samples < 1 (every mesh would score as empty) or fscore_threshold not a positive distance.
+    """
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise AonetError(f"--n-samples {n_samples}: must be an integer >= 1 (points sampled on each predicted mesh; "
+                         "ONet: 100000)")
+    if not (isinstance(fscore_threshold, (int, float)) and math.isfinite(fscore_threshold) and fscore_threshold > 0):
+        raise AonetError(f"--fscore-threshold {fscore_threshold}: must be a distance > 0 (default 0.01 = 1% of the "
+                         "unit cube side)")
+
+
+def _check_ground_truth(gt: dict[str, np.ndarray], model_dir: Path) -> None:
+    """AonetError naming points.npz / pointcloud.npz when GT points, normals or the surface are unusable."""
+    for name, key in (("points.npz", "points"), ("pointcloud.npz", "pointcloud"), ("pointcloud.npz", "normals")):
+        problem = coordinate_problem(gt[key])
+        if problem:
+            raise AonetError(f"{model_dir / name}: {key} has {problem}")
+    if len(gt["pointcloud"]) == 0:
+        raise AonetError(f"{model_dir / 'pointcloud.npz'}: no surface points")
+
+
+def _read_prediction(path: Path | None) -> tuple[bytes | None, str, str]:
+    """(bytes or None, SHA-1 ("" missing, "?" unreadable), problem ("" or "unreadable: ...")) of a mesh file."""
+    if path is None:
+        return None, "", ""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        return None, "?", f"unreadable: {exc.strerror or exc}"
+    return data, hashlib.sha1(data).hexdigest(), ""
 
 
 def evaluate(
@@ -239,96 +289,124 @@ def evaluate(
     fscore_threshold: float = FSCORE_THRESHOLD,
     bootstrap: int = 1000,
     limit: int | None = None,
+    overwrite: bool = False,
+    skip_bad_gt: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Score the meshes of a split and write per_shape.csv, summary.json and table.md into `out_dir`.
+    """Score the meshes of a split into `out_dir`: per_shape.csv (row by row), then summary.json and table.md.
+
+    Resumable: each shape's row is appended to per_shape.csv (flushed) as soon as it is scored, so a rerun of the
+    same command after a kill scores only the remaining shapes (and any whose mesh file changed since, by its
+    SHA-1); the summary is made from the whole file and equals an uninterrupted run's. The settings that change
+    the numbers (data, split, n_samples, seed, fscore_threshold) are recorded in eval_settings.json, and a rerun
+    with other ones is refused rather than mixing rows (`overwrite` starts over). Every shape uses the same
+    sampling seed, so a row does not depend on which shapes were scored before it.
 
     Args:
         meshes_dir: folder holding ``meshes/<synset>/<model>.off`` (or the ``meshes`` folder itself); ONet's
             `generate.py` output works as is. Meshes must be in the data's normalised object frame.
         data_root: dataset in ONet's layout (``points.npz`` and ``pointcloud.npz`` per shape).
         split: which ``<split>.lst`` lists the shapes to score.
-        out_dir: output folder (created).
+        out_dir: output folder (created, and checked writable, before the first shape).
         categories: names or synsets to restrict to (default: all categories of the dataset).
-        n_samples: points sampled on each predicted mesh (ONet: 100,000); seed: sampling seed.
-        fscore_threshold: F-score distance (default 0.01: 1% of the unit cube side).
+        n_samples: points sampled on each predicted mesh, >= 1 (ONet: 100,000); seed: sampling seed.
+        fscore_threshold: F-score distance, > 0 (default 0.01: 1% of the unit cube side).
         bootstrap: resamples for the confidence intervals.
         limit: only the first `limit` shapes of each category (match `generate(limit=...)`).
+        overwrite: discard the rows already in `out_dir` and score everything again.
+        skip_bad_gt: skip shapes whose ground truth is missing, corrupt or non-finite (listed in the summary under
+            "skipped_bad_gt", in no mean) instead of stopping with an error.
         progress: show a progress bar.
 
     Returns:
-        the `summarize` dict, plus "meshes", "data", "split" and "seconds_per_shape".
+        the `summarize` dict, plus "meshes", "data", "split", "n_samples", "skipped_bad_gt" ({"synset/model":
+        reason}), "n_skipped_bad_gt" and "seconds_per_shape" (the mean of the rows' times, the only entry that
+        differs between a resumed and an uninterrupted run).
+
+    Raises:
+        AonetError: bad options, bad ground truth (without `skip_bad_gt`), rows in `out_dir` from other settings.
+        OSError: `out_dir` cannot be created or written (raised before any shape is scored).
+        Interrupted: on Ctrl-C, after the rows scored so far were saved (rerun to resume).
     """
     from tqdm import tqdm
 
     from aonet.data import ShapeNetDataset, load_sample_dir
+    from aonet.meshfile import MeshFileError
     from aonet.metrics import eval_mesh
 
+    check_options(n_samples, fscore_threshold)
     if not Path(meshes_dir).is_dir():
         raise FileNotFoundError(f"{meshes_dir}: no such meshes folder")
     dataset = ShapeNetDataset(data_root, split, categories, n_points=1, random_view=False)
     shapes = [dataset.models[i] for i in dataset.first_per_category(limit)]
     if not shapes:
         raise AonetError(f"{data_root}: split {split!r} has no shapes")
-    rows: list[dict[str, Any]] = []
-    bar = tqdm(shapes, desc="eval", unit="shape", disable=not progress, dynamic_ncols=True)
-    for synset, model in bar:
-        t0 = time.perf_counter()
-        gt = load_sample_dir(Path(data_root) / synset / model)
-        path = find_mesh(meshes_dir, synset, model)
-        mesh, unreadable = None, False
-        if path is not None:
-            try:
-                mesh = load_mesh(path)
-            except Exception:  # noqa: BLE001 — a corrupt prediction is scored as empty and reported
-                unreadable = True
-        scores = eval_mesh(
-            mesh, gt["pointcloud"], gt["normals"], gt["points"], gt["occupancies"],
-            n_samples=n_samples, seed=seed, fscore_threshold=fscore_threshold,
-        )  # fmt: skip
-        rows.append({
-            "synset": synset, "category": dataset.category_names.get(synset, synset), "model": model,
-            "missing": path is None, "unreadable": unreadable, **scores,
-            "vertices": 0 if mesh is None else len(mesh.vertices), "faces": 0 if mesh is None else len(mesh.faces),
-            "seconds": time.perf_counter() - t0,
-        })  # fmt: skip
-        bar.set_postfix(iou=f"{np.mean([r['iou'] for r in rows]):.3f}")
+    settings = {"data": str(Path(data_root).resolve()), "split": split, "n_samples": int(n_samples),
+                "seed": int(seed), "fscore_threshold": float(fscore_threshold)}  # fmt: skip
+    out = Path(out_dir)
+    rows: dict[tuple[str, str], dict[str, Any]] = {}
+    skipped: dict[str, str] = {}
+    with RowLog(out, settings, overwrite=overwrite) as row_log:
+        selected = set(shapes)
+        foreign = [f"{s}/{m}" for s, m in row_log.rows if (s, m) not in selected]
+        if foreign:
+            raise AonetError(f"{row_log.csv_path}: has {len(foreign)} shapes outside this selection (e.g. {foreign[0]}); "
+                             "rerun with the same --categories / --limit / --split to resume, pass --overwrite to "
+                             "start over, or choose another --out")
+        resumed = 0
+        bar = tqdm(shapes, desc="eval", unit="shape", disable=not progress, dynamic_ncols=True)
+        try:
+            for synset, model in bar:
+                t0 = time.perf_counter()
+                path = find_mesh(meshes_dir, synset, model)
+                data, digest, problem = _read_prediction(path)
+                previous = row_log.rows.get((synset, model))
+                if previous is not None and previous.get("mesh_sha1") == digest:
+                    rows[(synset, model)] = previous  # scored before, the same mesh
+                    resumed += 1
+                    continue
+                model_dir = Path(data_root) / synset / model
+                try:
+                    gt = load_sample_dir(model_dir)
+                    _check_ground_truth(gt, model_dir)
+                except (AonetError, FileNotFoundError) as exc:
+                    if not skip_bad_gt:
+                        raise AonetError(f"bad ground truth: {exc} (--skip-bad-gt skips and lists such shapes)") from exc
+                    skipped[f"{synset}/{model}"] = str(exc)
+                    continue
+                mesh = None
+                if data is not None:
+                    try:
+                        mesh = load_mesh(path, data)
+                    except MeshFileError as exc:
+                        problem = f"{exc.kind}: {exc.detail}"
+                scores = eval_mesh(
+                    mesh, gt["pointcloud"], gt["normals"], gt["points"], gt["occupancies"],
+                    n_samples=n_samples, seed=seed, fscore_threshold=fscore_threshold,
+                )  # fmt: skip
+                rows[(synset, model)] = row_log.append({
+                    "synset": synset, "category": dataset.category_names.get(synset, synset), "model": model,
+                    "missing": path is None, "unreadable": bool(problem), "problem": " ".join(problem.split())[:300],
+                    **scores, "vertices": 0 if mesh is None else len(mesh.vertices),
+                    "faces": 0 if mesh is None else len(mesh.faces), "seconds": time.perf_counter() - t0,
+                    "mesh_sha1": digest,
+                })  # fmt: skip
+                bar.set_postfix(iou=f"{np.mean([r['iou'] for r in rows.values()]):.3f}")
+        except KeyboardInterrupt:
+            raise Interrupted(f"eval interrupted: {len(rows)} of {len(shapes)} shapes are in {row_log.csv_path}; "
+                              "rerun the same command to score the rest") from None
+        final = [rows[key] for key in shapes if key in rows]  # the order of an uninterrupted run
+        row_log.finish(final)
+    if resumed:
+        log.info(f"resumed: {resumed} of {len(shapes)} shapes were already scored in {out}")
 
-    summary = summarize(rows, category_names=dataset.category_names, bootstrap=bootstrap, seed=seed,
+    summary = summarize(final, category_names=dataset.category_names, bootstrap=bootstrap, seed=seed,
                         fscore_threshold=fscore_threshold)
     summary.update({
         "meshes": str(meshes_dir), "data": str(data_root), "split": split, "n_samples": n_samples,
-        "seconds_per_shape": float(np.mean([r["seconds"] for r in rows])),
+        "skipped_bad_gt": skipped, "n_skipped_bad_gt": len(skipped),
+        "seconds_per_shape": float(np.mean([r["seconds"] for r in final])) if final else float("nan"),
     })  # fmt: skip
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    write_rows(rows, out / "per_shape.csv")
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "table.md", format_table(summary, title=f"{Path(meshes_dir).name} on {split}"))
     return summary
-
-
-def write_rows(rows: list[dict[str, Any]], path: str | os.PathLike) -> None:
-    """Per-shape rows -> CSV with `ROW_FIELDS` columns (floats with 6 significant digits)."""
-    with Path(path).open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=ROW_FIELDS, extrasaction="ignore")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-
-
-def read_rows(path: str | os.PathLike) -> list[dict[str, Any]]:
-    """per_shape.csv -> rows for `summarize` (metrics as floats, flags as bools)."""
-    rows = []
-    with Path(path).open(newline="") as f:
-        for raw in csv.DictReader(f):
-            row: dict[str, Any] = dict(raw)
-            for key in ("iou", "chamfer_l1", "chamfer_l1_x10", "normal_consistency", "fscore", "precision",
-                        "recall", "accuracy", "completeness", "seconds"):  # fmt: skip
-                if key in row:
-                    row[key] = float(row[key])
-            for key in ("empty", "missing", "unreadable"):
-                if key in row:
-                    row[key] = row[key] == "True"
-            rows.append(row)
-    return rows

@@ -39,6 +39,27 @@ EMPTY_VALUES: dict[str, float] = {
 }
 """Metric values of an empty prediction (ONet's `EMPTY_PCL_DICT`; F-score, precision, recall 0)."""
 
+MAX_ABS_COORDINATE = 1e4
+"""Largest |coordinate| a predicted or GT point may have. The metrics run in float32 (KD-tree, surface samples,
+winding numbers), whose spacing at 1e4 is ~1e-3, a tenth of the F-score distance; beyond ~1e19 squared distances
+overflow and the KD-tree returns no neighbour at all. Shapes are normalised to a unit bounding box (ONet's box is
+[-0.55, 0.55]^3) and marching cubes cannot leave it, so a coordinate of 10,000 object sizes is a broken file or a
+mesh in another frame, never a prediction to score."""
+
+
+def coordinate_problem(points: np.ndarray) -> str | None:
+    """What is wrong with an (N, 3) array of coordinates ("N non-finite values", "|coordinate| up to X"), or None."""
+    points = np.asarray(points)
+    if points.size == 0:
+        return None
+    finite = np.isfinite(points)
+    if not finite.all():
+        return f"{int((~finite).sum())} non-finite values (NaN or inf)"
+    largest = float(np.abs(points).max())
+    if largest > MAX_ABS_COORDINATE:
+        return f"|coordinate| up to {largest:.3g}, more than {MAX_ABS_COORDINATE:g}"
+    return None
+
 
 # ------------------------------------------------------------------------------------------------ inside test
 def _is_closed_cycle(faces: np.ndarray) -> bool:
@@ -247,7 +268,12 @@ def fscore(
 
     Returns:
         (fscore, precision, recall), each in [0, 1].
+
+    Raises:
+        ValueError: threshold not a positive finite number.
     """
+    if not (math.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"F-score threshold must be a positive distance, got {threshold}")
     precision = float(np.mean(np.asarray(accuracy_distances) < threshold))
     recall = float(np.mean(np.asarray(completeness_distances) < threshold))
     f = 2.0 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
@@ -341,7 +367,20 @@ def eval_mesh(
     Returns:
         dict: iou, chamfer_l1, chamfer_l1_x10, normal_consistency, fscore, precision, recall, accuracy,
         completeness (floats) and empty (bool).
+
+    Raises:
+        ValueError: n_samples < 1, fscore_threshold <= 0, or non-finite / larger than `MAX_ABS_COORDINATE`
+            coordinates in the mesh or the GT (which would give meaningless numbers or none at all).
     """
+    if not (isinstance(n_samples, (int, np.integer)) and n_samples >= 1):
+        raise ValueError(f"n_samples must be a positive integer, got {n_samples}")
+    if not (math.isfinite(fscore_threshold) and fscore_threshold > 0):
+        raise ValueError(f"fscore_threshold must be a positive distance, got {fscore_threshold}")
+    for name, array in (("pointcloud", pointcloud), ("normals", normals), ("points", points),
+                        ("mesh vertices", None if mesh is None else mesh.vertices)):  # fmt: skip
+        problem = None if array is None else coordinate_problem(array)
+        if problem:
+            raise ValueError(f"{name}: {problem}")
     if is_empty(mesh):
         return {**EMPTY_VALUES, "empty": True}
     with ThreadPoolExecutor(1) as pool:  # the inside test overlaps the single-threaded parts of the rest

@@ -32,7 +32,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_generate)
 
-    p = subparsers.add_parser("eval", help="score meshes against a split: per_shape.csv, summary.json, table.md")
+    p = subparsers.add_parser(
+        "eval", help="score meshes against a split: per_shape.csv, summary.json, table.md",
+        description="Score meshes against a split. Each shape's row is appended to OUT/per_shape.csv as soon as it "
+                    "is scored; rerunning the same command after an interruption scores only the remaining shapes "
+                    "(and meshes that changed since), and the summary equals an uninterrupted run's. A rerun with "
+                    "other --data/--split/--n-samples/--seed/--fscore-threshold is refused (--overwrite starts over). "
+                    "A missing or bad prediction (unreadable, truncated, bad face index, non-finite or out-of-range "
+                    "coordinates) is scored as an empty mesh and named; bad ground truth stops the run naming the "
+                    "file, or is skipped and listed with --skip-bad-gt. Exit code 1 when some shape was missing, bad "
+                    "or skipped (all named in summary.json).",
+    )  # fmt: skip
     p.add_argument("--meshes", required=True, help="folder with meshes/<synset>/<model>.off (ours or ONet's)")
     p.add_argument("--data", required=True, help="dataset root in ONet's layout")
     p.add_argument("--split", default="test", help="split list to score (default: test)")
@@ -45,6 +55,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--limit", type=int, help="only the first N shapes of each category")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--overwrite", action="store_true",
+                   help="score every shape again, discarding the rows already in OUT (default: resume)")
+    p.add_argument("--skip-bad-gt", action="store_true",
+                   help="skip shapes whose ground truth is missing, corrupt or non-finite (listed in summary.json, in "
+                        "no mean) instead of stopping with an error")
     p.set_defaults(func=run_eval)
 
 
@@ -71,15 +86,19 @@ def run_generate(args: argparse.Namespace) -> int:
 def run_eval(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from aonet.errors import EXIT_OK, EXIT_PARTIAL
     from aonet.evaluate import evaluate
 
     summary = evaluate(
         args.meshes, args.data, args.split, args.out, categories=args.categories, n_samples=args.n_samples,
         seed=args.seed, fscore_threshold=args.fscore_threshold, bootstrap=args.bootstrap, limit=args.limit,
-        progress=not args.no_progress,
+        overwrite=args.overwrite, skip_bad_gt=args.skip_bad_gt, progress=not args.no_progress,
     )  # fmt: skip
     print((Path(args.out) / "table.md").read_text(), end="")
-    if summary["missing"]:
-        shown = ", ".join(summary["missing"][:5]) + (" ..." if len(summary["missing"]) > 5 else "")
-        print(f"missing meshes (scored as empty): {len(summary['missing'])}: {shown}")
-    return 0
+    listed = (("missing meshes (scored as empty)", summary["missing"]),
+              ("bad meshes (scored as empty)", [f"{k} ({v})" for k, v in summary["bad_predictions"].items()]),
+              ("skipped for bad ground truth", list(summary["skipped_bad_gt"])))  # fmt: skip
+    for label, names in listed:
+        if names:
+            print(f"{label}: {len(names)}: " + ", ".join(names[:5]) + (" ..." if len(names) > 5 else ""))
+    return EXIT_PARTIAL if any(names for _, names in listed) else EXIT_OK
