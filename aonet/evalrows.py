@@ -186,15 +186,21 @@ class RowLog:
             self.rows[(row["synset"], row["model"])] = row
 
     def _sync(self) -> None:
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+        except OSError as exc:  # write errors (disk full) name no file: name it
+            raise OSError(exc.errno, exc.strerror or str(exc), str(self.csv_path)) from exc
         self._last_sync = time.monotonic()
 
     def append(self, row: dict[str, Any]) -> dict[str, Any]:
         """Write one row now (flushed; fsynced at most every `FSYNC_SECONDS`); returns it as it reads back."""
         cells = format_row(row)
-        self._writer.writerow(cells)
-        self._file.flush()
+        try:
+            self._writer.writerow(cells)
+            self._file.flush()
+        except OSError as exc:
+            raise OSError(exc.errno, exc.strerror or str(exc), str(self.csv_path)) from exc
         if time.monotonic() - self._last_sync >= FSYNC_SECONDS:
             self._sync()
         return parse_row(cells)

@@ -251,7 +251,7 @@ def check_options(n_samples: int, fscore_threshold: float) -> None:
     if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
         raise AonetError(f"--n-samples {n_samples}: must be an integer >= 1 (points sampled on each predicted mesh; "
                          "ONet: 100000)")
-    if not (isinstance(fscore_threshold, (int, float)) and math.isfinite(fscore_threshold) and fscore_threshold > 0):
+    if not (isinstance(fscore_threshold, (int, float, np.floating)) and math.isfinite(fscore_threshold) and fscore_threshold > 0):
         raise AonetError(f"--fscore-threshold {fscore_threshold}: must be a distance > 0 (default 0.01 = 1% of the "
                          "unit cube side)")
 
@@ -353,7 +353,7 @@ def evaluate(
             raise AonetError(f"{row_log.csv_path}: has {len(foreign)} shapes outside this selection (e.g. {foreign[0]}); "
                              "rerun with the same --categories / --limit / --split to resume, pass --overwrite to "
                              "start over, or choose another --out")
-        resumed = 0
+        resumed, iou_sum = 0, 0.0
         bar = tqdm(shapes, desc="eval", unit="shape", disable=not progress, dynamic_ncols=True)
         try:
             for synset, model in bar:
@@ -364,6 +364,7 @@ def evaluate(
                 if previous is not None and previous.get("mesh_sha1") == digest:
                     rows[(synset, model)] = previous  # scored before, the same mesh
                     resumed += 1
+                    iou_sum += previous["iou"]
                     continue
                 model_dir = Path(data_root) / synset / model
                 try:
@@ -391,7 +392,8 @@ def evaluate(
                     "faces": 0 if mesh is None else len(mesh.faces), "seconds": time.perf_counter() - t0,
                     "mesh_sha1": digest,
                 })  # fmt: skip
-                bar.set_postfix(iou=f"{np.mean([r['iou'] for r in rows.values()]):.3f}")
+                iou_sum += rows[(synset, model)]["iou"]
+                bar.set_postfix(iou=f"{iou_sum / len(rows):.3f}")
         except KeyboardInterrupt:
             raise Interrupted(f"eval interrupted: {len(rows)} of {len(shapes)} shapes are in {row_log.csv_path}; "
                               "rerun the same command to score the rest") from None
