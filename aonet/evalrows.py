@@ -129,7 +129,7 @@ class RowLog:
         self.csv_path, self.settings_path = self.dir / CSV_NAME, self.dir / SETTINGS_NAME
         self.rows: dict[tuple[str, str], dict[str, Any]] = {}
         """Rows already in the file, by (synset, model) (the last one of a shape scored twice)."""
-        resume = self.csv_path.exists() and not overwrite
+        resume = not overwrite and self.csv_path.is_file() and self.csv_path.stat().st_size > 0  # empty: killed at once
         if resume:
             self._check_settings(settings)
         self._file = self.csv_path.open("a+", newline="", encoding="utf-8")  # "w" would truncate before the lock

@@ -383,8 +383,8 @@ def evaluate(
                         problem = f"{exc.kind}: {exc.detail}"
                 scores = eval_mesh(
                     mesh, gt["pointcloud"], gt["normals"], gt["points"], gt["occupancies"],
-                    n_samples=n_samples, seed=seed, fscore_threshold=fscore_threshold,
-                )  # fmt: skip
+                    n_samples=n_samples, seed=seed, fscore_threshold=fscore_threshold, check_inputs=False,
+                )  # fmt: skip  (checked above: _check_ground_truth, load_mesh)
                 rows[(synset, model)] = row_log.append({
                     "synset": synset, "category": dataset.category_names.get(synset, synset), "model": model,
                     "missing": path is None, "unreadable": bool(problem), "problem": " ".join(problem.split())[:300],

@@ -353,6 +353,7 @@ def eval_mesh(
     n_samples: int = 100_000,
     seed: int = 0,
     fscore_threshold: float = FSCORE_THRESHOLD,
+    check_inputs: bool = True,
 ) -> dict[str, Any]:
     """All metrics of one predicted mesh against one GT shape (ONet's `MeshEvaluator.eval_mesh`).
 
@@ -363,6 +364,7 @@ def eval_mesh(
         occupancies: (N,) GT occupancy (bool, or float thresholded at 0.5), unpacked.
         n_samples: surface samples drawn on the prediction (ONet: 100,000); seed: their seed.
         fscore_threshold: F-score distance (default 0.01 = 1% of the unit cube side).
+        check_inputs: check the coordinates (False when the caller has, as `aonet.evaluate` does: ~1 ms).
 
     Returns:
         dict: iou, chamfer_l1, chamfer_l1_x10, normal_consistency, fscore, precision, recall, accuracy,
@@ -378,7 +380,7 @@ def eval_mesh(
         raise ValueError(f"fscore_threshold must be a positive distance, got {fscore_threshold}")
     for name, array in (("pointcloud", pointcloud), ("normals", normals), ("points", points),
                         ("mesh vertices", None if mesh is None else mesh.vertices)):  # fmt: skip
-        problem = None if array is None else coordinate_problem(array)
+        problem = None if array is None or not check_inputs else coordinate_problem(array)
         if problem:
             raise ValueError(f"{name}: {problem}")
     if is_empty(mesh):
