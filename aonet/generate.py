@@ -47,31 +47,6 @@ def write_off(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
     atomic_write_bytes(path, "".join(lines).encode())  # a crash never leaves a half-written mesh
 
 
-def read_off(path: str | os.PathLike) -> trimesh.Trimesh:
-    """Read an OFF file fast (numpy parsing for the usual all-triangle files; trimesh for anything else).
-
-    Returns the mesh unprocessed (no vertex merging or reordering), possibly empty.
-    Raises ValueError for a file that is not OFF.
-    """
-    text = Path(path).read_text()
-    if "#" in text:  # comments
-        text = "\n".join(line.split("#", 1)[0] for line in text.splitlines())
-    tokens = text.split(None, 4)
-    if not tokens or not tokens[0].upper().endswith("OFF"):
-        raise AonetError(f"{path}: not an OFF file")
-    if tokens[0].upper() != "OFF":  # COFF, NOFF, ...: let trimesh handle the variants
-        return trimesh.load(path, file_type="off", force="mesh", process=False)
-    n_vertices, n_faces = int(tokens[1]), int(tokens[2])
-    numbers = np.fromstring(tokens[4], sep=" ") if len(tokens) > 4 else np.zeros(0)  # C parser
-    if len(numbers) != 3 * n_vertices + 4 * n_faces or (
-        n_faces and not np.all(numbers[3 * n_vertices :: 4] == 3)
-    ):  # polygons or per-face colours
-        return trimesh.load(path, file_type="off", force="mesh", process=False)
-    vertices = numbers[: 3 * n_vertices].reshape(n_vertices, 3)
-    faces = numbers[3 * n_vertices :].reshape(n_faces, 4)[:, 1:].astype(np.int64)
-    return trimesh.Trimesh(vertices, faces, process=False)
-
-
 def _save_image(image: torch.Tensor, path: Path) -> None:
     """(3, H, W) float in [0, 1] -> PNG."""
     from PIL import Image

@@ -269,14 +269,6 @@ def test_unusable_out_fails_before_the_first_shape(data, meshes, tmp_path, no_sc
     assert blocker.read_text() == "a file\n"
 
 
-def _cli_maps_os_errors() -> bool:
-    import aonet.errors
-
-    return hasattr(aonet.errors, "describe_os_error")
-
-
-@pytest.mark.xfail(not _cli_maps_os_errors(), strict=True,
-                   reason="the CLI's OSError -> EXIT_OS mapping comes with another branch of issue 11")
 def test_unusable_out_is_one_line_with_exit_os(data, meshes, tmp_path, capsys, no_scoring):
     from aonet.errors import EXIT_OS
 

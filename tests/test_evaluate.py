@@ -146,7 +146,8 @@ def test_eval_accepts_onet_layout_and_counts_missing_meshes(tiny_data, tmp_path)
 
 
 def test_off_round_trip(tmp_path):
-    from aonet.generate import read_off, write_off
+    from aonet.generate import write_off
+    from aonet.meshfile import read_off
 
     box = trimesh.creation.box(extents=(0.3, 0.2, 0.1))
     write_off(box, tmp_path / "a.off")
