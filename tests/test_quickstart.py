@@ -64,16 +64,12 @@ def test_a_model_stopped_by_the_safety_limit_is_reported_degraded_and_a_rerun_tr
     assert mesh.stat().st_mtime_ns != before  # the degraded model's meshes were replaced
 
 
-@pytest.mark.parametrize("option, value, message", [
-    ("--steps", "0", "--steps must be >= 1, got 0"),
-    ("--train-seconds", "-5", "--train-seconds must be >= 0 (0 = no limit), got -5.0"),
-    ("--train-seconds", "nan", "--train-seconds must be >= 0 (0 = no limit), got nan"),
-])  # fmt: skip
-def test_bad_step_and_time_options_are_one_line_errors_before_any_work(tmp_path, capsys, option, value, message):
-    from aonet.cli import main
+@pytest.mark.parametrize("option, value", [("--steps", "0"), ("--train-seconds", "-5"), ("--train-seconds", "nan")])
+def test_bad_step_and_time_options_are_one_line_errors_before_any_work(tmp_path, capsys, option, value):
+    from badinput import assert_clean_failure, run_cli
+
     from aonet.errors import EXIT_USAGE
 
-    assert main(["quickstart", "--out", str(tmp_path / "qs"), option, value]) == EXIT_USAGE
-    err = capsys.readouterr().err
-    assert err.strip() == f"aonet: error: {message}"
+    result = run_cli(["quickstart", "--out", tmp_path / "qs", option, value], capsys)
+    assert_clean_failure(result, EXIT_USAGE, option, value)
     assert not (tmp_path / "qs").exists()
