@@ -42,12 +42,12 @@ class QuickstartSettings:
     n_points: int = 20_000
     n_surface: int = 20_000
     variants: tuple[str, ...] = ("none", "attn12")
-    max_steps: int = 4000
+    max_steps: int = 1000
     """Training steps per model: the result is a function of this, not of the machine's speed."""
     train_seconds: float = 1800.0
     """Safety limit per model in seconds (0 = none), far above an idle machine's time so that a busy one still
     trains every step. A model it stops has fewer steps: the log and the report then say its result is degraded."""
-    validate_every: int = 500
+    validate_every: int = 250
     """Validate (and keep the best checkpoint by val IoU, which generates the meshes) every this many steps."""
     resolution0: int = 32
     upsampling_steps: int = 1
