@@ -1,17 +1,18 @@
 """CPU thread and wait policy: aonet's fair share of a CPU that other processes also use.
 
 Cause (measured, BENCHMARKS.md "Contention"): torch's CPU kernels run in libgomp (GNU OpenMP) parallel regions, and
-after each region libgomp's worker threads spin for GOMP_SPINCOUNT iterations (default 300,000, a few ms) before they
-sleep. aonet runs thousands of short regions (4,096-point decoder chunks x layers), so while another process holds a
-core the spinning workers fight it and every region waits for a descheduled thread: the decoder on 100k points took
-10.6 s beside one busy loop with the default spin, 4.1 s with OMP_WAIT_POLICY=PASSIVE (no spinning: every region
-wakes sleeping workers through the kernel) and 2.2 s with a *bounded* spin, GOMP_SPINCOUNT=10000 (1.4 s without the
-busy loop; 1,000 and 100,000 were slower both ways). Two levers, because they act at different times:
+after each region libgomp's worker threads spin for GOMP_SPINCOUNT iterations (default 300,000) before they sleep.
+aonet runs thousands of short regions (4,096-point decoder chunks x layers), so while another process holds a core
+the spinning workers fight it and every region waits for a descheduled thread (the decoder on 100k points: 1.5 s
+alone, 5.5 s beside one busy loop). A shorter spin (GOMP_SPINCOUNT=10,000, OMP_WAIT_POLICY=PASSIVE) looked best on a
+loaded machine but, measured on a quiet one, made every idle path up to 2.1x slower (sleeping workers are woken
+through the kernel at every region). So the spin stays at libgomp's own value, pinned explicitly, and the thread
+count does the work: with one thread there are no worker threads to spin. Two levers, acting at different times:
 
 1. `configure_environment()` — before torch loads (libgomp reads its variables once, when it is loaded): sets
-   GOMP_SPINCOUNT=10000 unless the user set OMP_WAIT_POLICY, GOMP_SPINCOUNT or KMP_BLOCKTIME (Intel OpenMP) themselves.
-   The CLI calls it first thing and `import aonet` calls it when torch is not yet imported; if torch came first it
-   is too late and says so (`policy().spin`), and only lever 2 applies.
+   GOMP_SPINCOUNT=300000 unless the user set OMP_WAIT_POLICY, GOMP_SPINCOUNT or KMP_BLOCKTIME (Intel OpenMP)
+   themselves. The CLI calls it first thing and `import aonet` calls it when torch is not yet imported; if torch came
+   first it is too late and says so (`policy().spin`), and only lever 2 applies.
 2. `adapt()` — at operation boundaries (each reconstruction batch, each training step): the torch thread count
    follows the cores other processes left free over the last interval, from /proc/stat (all CPUs' busy time) minus
    this process's own CPU time, divided by the wall time. Lowered at once, raised only after two agreeing samples
@@ -36,8 +37,8 @@ from dataclasses import dataclass
 
 log = logging.getLogger("aonet")
 
-SPINCOUNT = "10000"
-"""Bounded libgomp spin (iterations) set when the user chose no wait policy; see the module docstring."""
+SPINCOUNT = "300000"
+"""libgomp spin (iterations, its own default) pinned when the user chose no wait policy; see the module docstring."""
 WAIT_VARIABLES = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
 """Environment variables that mean the user chose a wait policy themselves: aonet then sets none."""
 SAMPLE_INTERVAL = 0.25
@@ -72,7 +73,7 @@ def configure_environment(environ: dict[str, str] | os._Environ | None = None,
             is loaded).
 
     Returns:
-        "bounded spin (GOMP_SPINCOUNT=10000)" when set here; "user's X=..." when the user set a wait variable;
+        "bounded spin (GOMP_SPINCOUNT=300000)" when set here; "user's X=..." when the user set a wait variable;
         "off" (AONET_THREADS=off); "too late (torch imported first)" otherwise.
     """
     environ = os.environ if environ is None else environ

@@ -1,6 +1,6 @@
 """Speed on a shared CPU: each aonet path alone, beside one and beside two single-thread busy loops, for today's
 behaviour (AONET_THREADS=off: torch's defaults, libgomp's default spin) and aonet's thread policy
-(`aonet.threads`: bounded spin GOMP_SPINCOUNT=10000 + thread count adapted at operation boundaries).
+(`aonet.threads`: GOMP_SPINCOUNT pinned + thread count adapted at operation boundaries).
 
 The wait policy must be in the environment before torch loads, so each policy runs in its own fresh worker process
 (this script with --worker), set up once (models, fixtures) and then asked over stdin to time every row; both

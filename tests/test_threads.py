@@ -27,8 +27,8 @@ def stat_text(busy: int, idle: int) -> str:
 
 def test_environment_bounded_spin_unless_user_or_too_late():
     env: dict[str, str] = {}
-    assert threads.configure_environment(env, modules={}) == "bounded spin (GOMP_SPINCOUNT=10000)"
-    assert env == {"GOMP_SPINCOUNT": "10000"}
+    assert threads.configure_environment(env, modules={}) == "bounded spin (GOMP_SPINCOUNT=300000)"
+    assert env == {"GOMP_SPINCOUNT": "300000"}
     for name in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME"):  # the user's choice is kept
         env = {name: "PASSIVE"}
         assert threads.configure_environment(env, modules={}) == f"user's {name}=PASSIVE"
@@ -60,8 +60,8 @@ def test_cli_sets_the_policy_before_torch_loads():
     base["PYTHONPATH"] = str(REPO)
     out = subprocess.run([sys.executable, "-c", probe, "info", "--preset", "tiny", "--threads", "1"], env=base,
                          capture_output=True, text=True, timeout=120)
-    assert "RESULT 10000 1 False 0" in out.stdout, out.stdout + out.stderr
-    assert "aonet: fixed by --threads/AONET_THREADS: 1 thread, bounded spin (GOMP_SPINCOUNT=10000)" in out.stderr
+    assert "RESULT 300000 1 False 0" in out.stdout, out.stdout + out.stderr
+    assert "aonet: fixed by --threads/AONET_THREADS: 1 thread, bounded spin (GOMP_SPINCOUNT=300000)" in out.stderr
     out = subprocess.run([sys.executable, "-c", probe, "info", "--preset", "tiny"],
                          env={**base, "OMP_WAIT_POLICY": "PASSIVE"}, capture_output=True, text=True, timeout=120)
     assert "RESULT None" in out.stdout, out.stdout + out.stderr
