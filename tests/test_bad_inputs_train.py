@@ -16,9 +16,9 @@ import pytest
 import torch
 
 from aonet.checkpoint import load_checkpoint, load_model, read_config, save_model
-from aonet.config import get_config
 from aonet.training import LATEST, TRAIN_CONFIG_FILE, train
 from tests.badinput import assert_clean_failure, run_cli, tree_hash
+from tests.test_train import tiny_cfg
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -33,18 +33,10 @@ def data(tmp_path_factory) -> Path:
     return root
 
 
-def _cfg(root: Path, **train_fields):
-    cfg = get_config("tiny")
-    cfg.data.root = str(root)
-    for key, value in train_fields.items():
-        setattr(cfg.train, key, value)
-    return cfg
-
-
 @pytest.fixture(scope="module")
 def trained(data, tmp_path_factory) -> Path:
     """A finished 2-step tiny run (model.safetensors + config.json)."""
-    return train(_cfg(data, max_steps=2, validate_every=2), tmp_path_factory.mktemp("trained") / "run",
+    return train(tiny_cfg(data, max_steps=2, validate_every=2), tmp_path_factory.mktemp("trained") / "run",
                  progress=False, tensorboard=False)
 
 
@@ -56,7 +48,7 @@ def _stopped_before_first_checkpoint(data: Path, run: Path) -> Path:
             raise RuntimeError("killed")
 
     with pytest.raises(RuntimeError, match="killed"):
-        train(_cfg(data, max_steps=4, checkpoint_every=1000, validate_every=1000), run, progress=False,
+        train(tiny_cfg(data, max_steps=4, checkpoint_every=1000, validate_every=1000), run, progress=False,
               tensorboard=False, on_step=die)
     assert (run / TRAIN_CONFIG_FILE).is_file() and not (run / LATEST).exists()
     return run
