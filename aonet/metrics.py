@@ -6,7 +6,8 @@ and ONet's sampling box is [-0.55, 0.55]^3 (side 1.1, with padding). Distances a
   completeness = mean over GT surface points of the distance to the nearest predicted point
   Chamfer-L1   = (accuracy + completeness) / 2, reported raw and x10 (the unit of ONet's paper tables)
   normal consistency = mean of |n_gt . n_pred| over both directions' nearest neighbours (unit normals)
-  IoU          = |inside_pred & occ_gt| / |inside_pred | occ_gt| on the GT occupancy points
+  IoU          = |inside_pred & occ_gt| / |inside_pred | occ_gt| on the GT occupancy points, inside_pred by
+                 `aonet.geometry.inside` (the inside test that labelled the ground truth)
   F-score      = harmonic mean of precision (pred points within d of GT) and recall (GT within d of pred),
                  with d = 0.01 = 1% of the side of the unit cube the shape is normalised into (Tatarchenko
                  et al. 2019). This is NOT 1% of ONet's padded 1.1 box (that would be d = 0.011).
@@ -22,6 +23,8 @@ from typing import Any
 
 import numpy as np
 import trimesh
+
+from aonet.geometry import inside, kdtree, nearest_neighbours, sample_surface, spatial_order
 
 FSCORE_THRESHOLD = 0.01
 """F-score distance: 1% of the side of the unit cube (the shape's longest bounding-box side is 1)."""
@@ -61,111 +64,6 @@ def coordinate_problem(points: np.ndarray) -> str | None:
     return None
 
 
-# ------------------------------------------------------------------------------------------------ inside test
-def _is_closed_cycle(faces: np.ndarray) -> bool:
-    """True when every directed edge (a, b) is matched by a (b, a): the winding number is then an integer,
-    constant on every connected region that the surface does not cross (closed, consistently oriented mesh,
-    self-intersections allowed)."""
-    edges = faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64)
-    n = int(faces.max()) + 1
-    forward = np.sort(edges[:, 0] * n + edges[:, 1])
-    backward = np.sort(edges[:, 1] * n + edges[:, 0])
-    return bool(np.array_equal(forward, backward))
-
-
-def _surface_free_labels(
-    vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, cell: float, grid: int, max_marks: int
-) -> np.ndarray | None:
-    """Label the cells of a grid^3 grid that no triangle's bounding box touches (0 = touched, 1.. = region)."""
-    from scipy import ndimage
-
-    corners = vertices[faces]  # (F, 3, 3)
-    slack = 1e-6 * grid
-    lo = np.floor((corners.min(axis=1) - origin) / cell - slack).astype(np.int64).clip(0, grid - 1)
-    hi = np.floor((corners.max(axis=1) - origin) / cell + slack).astype(np.int64).clip(0, grid - 1)
-    extent = hi - lo + 1  # (F, 3) cells per axis covered by each triangle's box
-    count = extent.prod(axis=1)
-    total = int(count.sum())
-    if total > max_marks:
-        return None
-    tri = np.repeat(np.arange(len(faces)), count)
-    rank = np.arange(total) - np.repeat(np.cumsum(count) - count, count)  # position inside the triangle's box
-    ex, ey = extent[tri, 0], extent[tri, 1]
-    ix = lo[tri, 0] + rank % ex
-    iy = lo[tri, 1] + (rank // ex) % ey
-    iz = lo[tri, 2] + rank // (ex * ey)
-    touched = np.zeros((grid,) * 3, dtype=bool)
-    touched[ix, iy, iz] = True
-    labels, _ = ndimage.label(~touched)
-    return labels
-
-
-def winding_number(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Generalised winding number of a triangle soup at query points (point-cloud-utils' fast approximation).
-
-    Args:
-        vertices: (V, 3) float; faces: (F, 3) int; points: (N, 3) float, same frame.
-
-    Returns:
-        (N,) float32: ~1 inside, ~0 outside, fractional near holes of open meshes (sign follows orientation).
-    """
-    import point_cloud_utils as pcu
-
-    return pcu.triangle_soup_fast_winding_number(
-        np.ascontiguousarray(vertices, dtype=np.float32),
-        np.ascontiguousarray(faces, dtype=np.int32),
-        np.ascontiguousarray(points, dtype=np.float32),
-    )
-
-
-def inside_mesh(
-    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, *, grid: int = 64, fast: bool = True
-) -> np.ndarray:
-    """Inside test: winding number > 0.5, robust to open, self-intersecting and multi-part meshes.
-
-    With `fast` and a closed, consistently oriented mesh, points in grid cells that no triangle's bounding box
-    touches take the winding number of one representative point of their surface-free region (the winding
-    number of such a mesh is constant there); the other points are tested one by one. The answer equals the
-    one-by-one test; only the time changes.
-
-    Args:
-        vertices: (V, 3) float mesh vertices; faces: (F, 3) int.
-        points: (N, 3) float query points.
-        grid: cells per axis of the acceleration grid over the points' bounding box.
-        fast: use the grid shortcut when it applies.
-
-    Returns:
-        (N,) bool, True inside.
-    """
-    points = np.asarray(points, dtype=np.float32)
-    vertices = np.asarray(vertices, dtype=np.float64)
-    faces = np.asarray(faces)
-    if len(faces) == 0 or len(points) == 0:
-        return np.zeros(len(points), dtype=bool)
-    labels = None
-    if fast and len(points) > 8 * grid**2 and _is_closed_cycle(faces):
-        columns = np.ascontiguousarray(points.T)  # (3, N): per-axis reductions ~10x faster than axis=0
-        origin = columns.min(axis=1).astype(np.float64)
-        cell = float((columns.max(axis=1) - origin).max()) / grid * (1 + 1e-6) + 1e-12
-        labels = _surface_free_labels(vertices, faces, origin, cell, grid, max_marks=8 * grid**3)
-    if labels is None:
-        return winding_number(vertices, faces, points) > 0.5
-    index = np.floor((points - origin) / cell).astype(np.int64).clip(0, grid - 1)
-    point_label = labels[index[:, 0], index[:, 1], index[:, 2]]
-    near = point_label == 0
-    n_regions = int(labels.max())
-    some_cell = np.zeros(n_regions + 1, dtype=np.int64)
-    some_cell[labels.ravel()] = np.arange(labels.size)  # any one cell of each region
-    centres = origin + (np.stack(np.unravel_index(some_cell[1:], labels.shape), axis=1) + 0.5) * cell
-    n_near = int(near.sum())
-    queries = np.concatenate([points[near], centres.astype(np.float32)])
-    inside_queries = winding_number(vertices, faces, queries) > 0.5
-    region_inside = np.concatenate([[False], inside_queries[n_near:]])
-    inside = region_inside[point_label]
-    inside[near] = inside_queries[:n_near]
-    return inside
-
-
 def iou(occupancy_pred: np.ndarray, occupancy_gt: np.ndarray) -> float:
     """Intersection over union of two occupancy vectors (N,) (bool, or probabilities thresholded at 0.5).
 
@@ -177,81 +75,6 @@ def iou(occupancy_pred: np.ndarray, occupancy_gt: np.ndarray) -> float:
 
 
 # ---------------------------------------------------------------------------------------------- point clouds
-def sample_surface(
-    mesh: trimesh.Trimesh, count: int, *, seed: int | np.random.Generator = 0, shuffle: bool = True
-) -> tuple[np.ndarray, np.ndarray]:
-    """Area-weighted uniform samples on a mesh with the normals of the faces they lie on.
-
-    The number of samples per face is drawn from the multinomial over face areas (the counts of `count` iid
-    area-weighted draws), then each sample gets a uniform position in its triangle.
-
-    Args:
-        mesh: triangle mesh (any frame); count: number of samples; seed: int or numpy Generator.
-        shuffle: return the samples in random order; False leaves them grouped by face in the order of
-            `mesh.faces` (same distribution; spatially coherent for marching-cubes meshes, which speeds up
-            nearest-neighbour queries).
-
-    Returns:
-        points (count, 3) float32, normals (count, 3) float32 unit length (right-hand rule of the face order).
-    """
-    rng = np.random.default_rng(seed)
-    corners = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)]  # (F, 3, 3)
-    edge1 = corners[:, 1] - corners[:, 0]
-    edge2 = corners[:, 2] - corners[:, 0]
-    cross = np.cross(edge1, edge2)
-    double_area = np.linalg.norm(cross, axis=1)
-    total = float(double_area.sum())
-    if len(double_area) == 0 or not total > 0:
-        raise ValueError("cannot sample a mesh with no surface area")
-    per_face = rng.multinomial(count, double_area / total)
-    face = np.repeat(np.arange(len(double_area)), per_face)
-    u, v = rng.random((2, count), dtype=np.float32)
-    fold = u + v > 1.0  # reflect into the triangle
-    u[fold], v[fold] = 1.0 - u[fold], 1.0 - v[fold]
-    base, e1, e2 = (x.astype(np.float32)[face] for x in (corners[:, 0], edge1, edge2))
-    points = base + u[:, None] * e1 + v[:, None] * e2
-    normals = (cross / np.maximum(double_area, 1e-300)[:, None]).astype(np.float32)[face]
-    if shuffle:
-        order = rng.permutation(count)
-        points, normals = points[order], normals[order]
-    return points, normals
-
-
-def _spatial_order(points: np.ndarray, bits: int = 8) -> np.ndarray:
-    """Permutation that sorts (N, 3) points along a Morton (Z-order) curve over their bounding box, so that
-    consecutive points are close: nearest-neighbour queries in that order share tree paths in cache."""
-    if len(points) < 2:
-        return np.arange(len(points))
-    columns = np.ascontiguousarray(points.T)  # (3, N): fast per-axis reductions
-    low = columns.min(axis=1, keepdims=True)
-    scale = ((1 << bits) - 1e-3) / max(float((columns.max(axis=1, keepdims=True) - low).max()), 1e-12)
-    key = np.zeros(points.shape[0], dtype=np.uint32)
-    for axis in range(3):
-        cell = ((columns[axis] - low[axis]) * scale).astype(np.uint32)
-        for bit in range(bits):  # interleave: bit b of axis a -> bit 3b + (2 - a)
-            key |= ((cell >> bit) & 1) << (3 * bit + 2 - axis)
-    return np.argsort(key)
-
-
-def _kdtree(points: np.ndarray) -> Any:
-    from pykdtree.kdtree import KDTree
-
-    return KDTree(np.ascontiguousarray(points, dtype=np.float32), leafsize=32)
-
-
-def nearest_neighbours(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each source point (N, 3), the Euclidean distance (N,) float to and index (N,) of its nearest target
-    point (M, 3) (exact, pykdtree). Queries run in Morton order (about 1.4x faster than random order on 100k)."""
-    source = np.ascontiguousarray(source, dtype=np.float32)
-    order = _spatial_order(source)
-    distance, index = _kdtree(target).query(source[order], k=1)
-    out_distance = np.empty(len(source), dtype=np.float64)
-    out_index = np.empty(len(source), dtype=np.int64)
-    out_distance[order] = distance
-    out_index[order] = index
-    return out_distance, out_index
-
-
 def _unit(vectors: np.ndarray) -> np.ndarray:
     vectors = np.asarray(vectors, dtype=np.float32)
     return vectors / np.maximum(np.linalg.norm(vectors, axis=1, keepdims=True), 1e-12)
@@ -301,12 +124,12 @@ def eval_pointcloud(
     clouds = []
     for points, normals in ((points_pred, normals_pred), (points_gt, normals_gt)):
         points = np.ascontiguousarray(points, dtype=np.float32)
-        order = _spatial_order(points)
+        order = spatial_order(points)
         clouds.append((points[order], None if normals is None else _unit(normals)[order]))
     (pred, n_pred), (gt, n_gt) = clouds
     with ThreadPoolExecutor(1) as pool:  # pykdtree builds single-threaded without the GIL: build both at once
-        gt_tree = pool.submit(_kdtree, gt)
-        pred_tree = _kdtree(pred)
+        gt_tree = pool.submit(kdtree, gt)
+        pred_tree = kdtree(pred)
         accuracy_d, accuracy_i = gt_tree.result().query(pred, k=1)
     completeness_d, completeness_i = pred_tree.query(gt, k=1)
     accuracy = float(accuracy_d.mean(dtype=np.float64))
@@ -386,11 +209,11 @@ def eval_mesh(
     if is_empty(mesh):
         return {**EMPTY_VALUES, "empty": True}
     with ThreadPoolExecutor(1) as pool:  # the inside test overlaps the single-threaded parts of the rest
-        inside = pool.submit(inside_mesh, np.asarray(mesh.vertices), np.asarray(mesh.faces), points)
+        inside_gt_points = pool.submit(inside, np.asarray(mesh.vertices), np.asarray(mesh.faces), points)
         samples, sample_normals = sample_surface(mesh, n_samples, seed=seed, shuffle=False)
         out: dict[str, Any] = eval_pointcloud(
             samples, sample_normals, pointcloud, normals, fscore_threshold=fscore_threshold
         )
-        out["iou"] = iou(inside.result(), occupancies)
+        out["iou"] = iou(inside_gt_points.result(), occupancies)
     out["empty"] = False
     return out

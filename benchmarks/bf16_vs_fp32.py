@@ -34,7 +34,8 @@ def main() -> None:
     from aonet.config import apply_overrides, get_config
     from aonet.data import ShapeNetDataset, build_synthetic
     from aonet.extract import ModelField, extract_mesh
-    from aonet.metrics import inside_mesh, iou
+    from aonet.geometry import inside
+    from aonet.metrics import iou
     from aonet.training import train
 
     root = Path(args.out)
@@ -69,7 +70,7 @@ def main() -> None:
             t0 = time.perf_counter()
             mesh, stats = extract_mesh(field)
             seconds = time.perf_counter() - t0
-            occ = inside_mesh(mesh.vertices, mesh.faces, points) if len(mesh.faces) else np.zeros(len(points), bool)
+            occ = inside(mesh.vertices, mesh.faces, points) if len(mesh.faces) else np.zeros(len(points), bool)
             reference = occ if reference is None else reference
             print(f"| {ds.models[i][1]} | {name} | {seconds:.3f} | {stats['points_evaluated']} | "
                   f"{field.points_rechecked} | {iou(occ, reference):.4f} |", flush=True)

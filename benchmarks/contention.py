@@ -45,6 +45,7 @@ def _setup(quick: bool):
     import torch
 
     import aonet
+    from aonet import geometry as G
     from aonet import metrics as M
     from aonet import threads
     from aonet.config import get_config
@@ -98,7 +99,7 @@ def _setup(quick: bool):
     sphere, _ = extract_mesh(lambda p: 50.0 * (0.4 - p.norm(dim=1)) + level, simplify=10_000)
     gt = sphere.copy()
     gt.vertices = gt.vertices * 1.05
-    cloud, normals = M.sample_surface(gt, 100_000, seed=1)
+    cloud, normals = G.sample_surface(gt, 100_000, seed=1)
     occ_points = np.random.default_rng(0).uniform(-0.55, 0.55, (100_000, 3)).astype(np.float32)
     occupancies = np.linalg.norm(occ_points, axis=1) < 0.42
 

@@ -18,6 +18,7 @@ import time
 import numpy as np
 import torch
 
+from aonet import geometry as G
 from aonet import metrics as M
 from aonet.extract import extract_mesh, probability_to_logit
 
@@ -44,21 +45,21 @@ def main() -> None:
     sphere, _ = extract_mesh(lambda p: 50.0 * (0.4 - p.norm(dim=1)) + level, simplify=args.faces)
     gt_mesh = sphere.copy()
     gt_mesh.vertices = gt_mesh.vertices * args.scale
-    pointcloud, normals = M.sample_surface(gt_mesh, 100_000, seed=1)
+    pointcloud, normals = G.sample_surface(gt_mesh, 100_000, seed=1)
     points = np.random.default_rng(0).uniform(-0.55, 0.55, (100_000, 3)).astype(np.float32)
     occupancies = np.linalg.norm(points, axis=1) < 0.4 * args.scale
-    samples, sample_normals = M.sample_surface(sphere, 100_000, seed=0)
+    samples, sample_normals = G.sample_surface(sphere, 100_000, seed=0)
     vertices, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
     print(f"prediction: {len(faces)} faces; GT: {len(pointcloud)} surface points, {len(points)} occupancy points; "
           f"GT scale {args.scale}; {args.threads} threads, {args.reps} reps (median / min seconds)")  # fmt: skip
 
     stages = {
         "eval_mesh (total)": lambda: M.eval_mesh(sphere, pointcloud, normals, points, occupancies),
-        "  sample 100k on prediction": lambda: M.sample_surface(sphere, 100_000, seed=0),
-        "  nearest neighbours pred -> GT": lambda: M.nearest_neighbours(samples, pointcloud),
-        "  nearest neighbours GT -> pred": lambda: M.nearest_neighbours(pointcloud, samples),
-        "  inside test (grid + winding number)": lambda: M.inside_mesh(vertices, faces, points),
-        "inside test, point by point (reference)": lambda: M.inside_mesh(vertices, faces, points, fast=False),
+        "  sample 100k on prediction": lambda: G.sample_surface(sphere, 100_000, seed=0),
+        "  nearest neighbours pred -> GT": lambda: G.nearest_neighbours(samples, pointcloud),
+        "  nearest neighbours GT -> pred": lambda: G.nearest_neighbours(pointcloud, samples),
+        "  inside test (grid + winding number)": lambda: G.inside(vertices, faces, points),
+        "inside test, point by point (reference)": lambda: G.inside(vertices, faces, points, fast=False),
         "surface metrics only (eval_pointcloud)": lambda: M.eval_pointcloud(samples, sample_normals, pointcloud, normals),
     }
     print("| stage | median s | min s |")

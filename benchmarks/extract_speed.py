@@ -27,7 +27,8 @@ import numpy as np
 import torch
 
 from aonet.extract import ModelField, extract_mesh, probability_to_logit
-from aonet.metrics import inside_mesh, iou
+from aonet.geometry import inside
+from aonet.metrics import iou
 from aonet.models import build_model
 
 LEVEL = probability_to_logit(0.2)
@@ -48,7 +49,7 @@ def timed(fn, reps: int):
 
 
 def mesh_iou(a, b, points: np.ndarray) -> float:
-    return iou(inside_mesh(a.vertices, a.faces, points), inside_mesh(b.vertices, b.faces, points))
+    return iou(inside(a.vertices, a.faces, points), inside(b.vertices, b.faces, points))
 
 
 def main() -> None:

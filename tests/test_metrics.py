@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from aonet import geometry as G
 from aonet import metrics as M
 
 
@@ -30,8 +31,8 @@ def subdivided_box(extents=(0.8, 0.6, 0.4)) -> trimesh.Trimesh:
 
 
 def test_identical_sphere_is_at_the_noise_floor(sphere, uniform_points):
-    gt_points, gt_normals = M.sample_surface(sphere, 100_000, seed=1)
-    occupancy = M.inside_mesh(sphere.vertices, sphere.faces, uniform_points)
+    gt_points, gt_normals = G.sample_surface(sphere, 100_000, seed=1)
+    occupancy = G.inside(sphere.vertices, sphere.faces, uniform_points)
     out = M.eval_mesh(sphere, gt_points, gt_normals, uniform_points, occupancy, seed=2)
     assert out["iou"] == 1.0 and out["empty"] is False
     assert 0.0020 < out["chamfer_l1"] < 0.0025  # ONet's noise floor: 0.00224 for two 100k samplings
@@ -51,7 +52,7 @@ def test_sphere_against_scaled_sphere_gives_analytic_iou(sphere, uniform_points)
     scale = 1.05
     big = sphere.copy()
     big.vertices = big.vertices * scale
-    gt_points, gt_normals = M.sample_surface(big, 100_000, seed=1)
+    gt_points, gt_normals = G.sample_surface(big, 100_000, seed=1)
     analytic = scale**-3
     points = jittered_grid()  # 103,823 points
     occupancy = np.linalg.norm(points, axis=1) < 0.4 * scale
@@ -73,7 +74,7 @@ def test_box_against_scaled_box_matches_onet():
     big.vertices = big.vertices * 1.05
     points = np.random.default_rng(0).uniform(-0.55, 0.55, (100_000, 3))
     occupancy = (np.abs(points) < 1.05 * np.array([0.4, 0.3, 0.2])).all(axis=1)
-    gt_points, gt_normals = M.sample_surface(big, 100_000, seed=1)
+    gt_points, gt_normals = G.sample_surface(big, 100_000, seed=1)
     out = M.eval_mesh(box, gt_points, gt_normals, points, occupancy)
     assert abs(out["iou"] - 0.8599) < 0.008  # sampling noise of 100k points: ~0.0027 per draw
     assert abs(out["iou"] - 1.05**-3) < 0.005
@@ -141,8 +142,8 @@ def _test_meshes() -> dict[str, trimesh.Trimesh]:
 @pytest.mark.parametrize("name", ["union", "capsule", "inward", "mixed"])
 def test_fast_inside_test_equals_point_by_point(name, uniform_points):
     mesh = _test_meshes()[name]
-    fast = M.inside_mesh(mesh.vertices, mesh.faces, uniform_points)
-    slow = M.inside_mesh(mesh.vertices, mesh.faces, uniform_points, fast=False)
+    fast = G.inside(mesh.vertices, mesh.faces, uniform_points)
+    slow = G.inside(mesh.vertices, mesh.faces, uniform_points, fast=False)
     assert np.array_equal(fast, slow)
     if name == "union":
         in_a = (np.abs(uniform_points) < 0.25).all(axis=1)
@@ -156,14 +157,14 @@ def test_inside_test_handles_an_open_box():
     open_box = trimesh.Trimesh(box.vertices, box.faces[~top], process=False)  # lid removed
     assert not open_box.is_watertight
     points = np.random.default_rng(1).uniform(-0.29, 0.2, (5000, 3))  # inside, below the opening
-    assert M.inside_mesh(open_box.vertices, open_box.faces, points).all()
+    assert G.inside(open_box.vertices, open_box.faces, points).all()
     outside = np.random.default_rng(2).uniform(0.32, 0.5, (5000, 3))
-    assert not M.inside_mesh(open_box.vertices, open_box.faces, outside).any()
+    assert not G.inside(open_box.vertices, open_box.faces, outside).any()
 
 
 def test_sample_surface_is_area_weighted_on_the_surface_with_unit_normals():
     box = trimesh.creation.box(extents=(1.0, 0.5, 0.25))
-    points, normals = M.sample_surface(box, 60_000, seed=0)
+    points, normals = G.sample_surface(box, 60_000, seed=0)
     assert points.dtype == np.float32 and points.shape == normals.shape == (60_000, 3)
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
     # every sample lies on the face its normal belongs to, and the faces are hit in proportion to area
@@ -173,5 +174,5 @@ def test_sample_surface_is_area_weighted_on_the_surface_with_unit_normals():
     share = np.bincount(axis, minlength=3) / len(points)
     area = np.array([0.5 * 0.25, 1.0 * 0.25, 1.0 * 0.5])
     assert np.allclose(share, area / area.sum(), atol=0.01)
-    again, _ = M.sample_surface(box, 60_000, seed=0)
+    again, _ = G.sample_surface(box, 60_000, seed=0)
     assert np.array_equal(points, again)
