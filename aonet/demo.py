@@ -56,9 +56,9 @@ def example_images(folder: str | os.PathLike, categories: tuple[str, ...] = ("ch
         if not path.is_file():
             from PIL import Image
 
-            from aonet.data.build import normalize_mesh
             from aonet.data.render import choy_cameras, render_views
             from aonet.data.synthetic import generate_shape
+            from aonet.geometry import normalize_mesh
 
             mesh, _, _ = normalize_mesh(generate_shape(name, 0))
             radius = float(np.linalg.norm(mesh.vertices, axis=1).max())
@@ -347,7 +347,7 @@ def _build_app(reconstructor: Any, *, compare: Any | None, labels: tuple[str | N
 
     from aonet.errors import AonetError
     from aonet.images import open_image
-    from aonet.reconstruct import export_mesh
+    from aonet.meshio import export_mesh
 
     label_a = labels[0] or "model A"
     label_b = (labels[1] or "model B") if compare is not None else None

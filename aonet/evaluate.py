@@ -17,24 +17,25 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from aonet.errors import AonetError, Interrupted
 from aonet.evalrows import ROW_FIELDS, RowLog, read_rows, write_rows
 from aonet.fileio import atomic_write_json, atomic_write_text
+from aonet.meshio import MESH_EXTENSIONS
 from aonet.metrics import FSCORE_THRESHOLD, MAX_ABS_COORDINATE, coordinate_problem
+
+if TYPE_CHECKING:
+    import trimesh
 
 log = logging.getLogger(__name__)
 
-__all__ = ["METRICS", "ROW_FIELDS", "evaluate", "find_mesh", "format_table", "load_mesh", "read_rows", "summarize",
-           "write_rows"]
+__all__ = ["METRICS", "ROW_FIELDS", "evaluate", "find_mesh", "format_table", "read_rows", "summarize", "write_rows"]
 
 METRICS = ("iou", "chamfer_l1", "chamfer_l1_x10", "normal_consistency", "fscore")
 """Metrics aggregated by `summarize` (all per shape; means over shapes)."""
-
-MESH_EXTENSIONS = (".off", ".ply", ".obj", ".stl", ".glb")
 
 
 # --------------------------------------------------------------------------------------------- aggregation
@@ -225,21 +226,17 @@ def find_mesh(meshes_dir: str | os.PathLike, synset: str, model: str) -> Path | 
     return None
 
 
-def load_mesh(path: str | os.PathLike, data: bytes | None = None):
-    """Read a predicted mesh strictly, without processing (no merging, no reorientation); None if it has no faces.
+def _load_prediction(path: Path, data: bytes) -> tuple[trimesh.Trimesh | None, str]:
+    """(mesh or None, problem) of a predicted mesh file read strictly (`aonet.meshio.load_mesh`, coordinates
+    bounded by `aonet.metrics.MAX_ABS_COORDINATE`): None for a mesh without faces (an empty prediction, no
+    problem) and for a file that cannot be used as it is, whose problem is "<kind>: <detail>"."""
+    from aonet.meshio import MeshFileError, load_mesh
 
-    Args:
-        path: the mesh file; data: its bytes when already read.
-
-    Raises:
-        aonet.meshfile.MeshFileError: unreadable, truncated, bad face index, non-finite coordinates, or a
-            coordinate beyond `aonet.metrics.MAX_ABS_COORDINATE` ("out_of_range"); `.kind` names which.
-    """
-    from aonet.meshfile import check_coordinates, read_mesh
-
-    mesh = read_mesh(path, data)
-    check_coordinates(mesh, MAX_ABS_COORDINATE, path)
-    return mesh if len(mesh.faces) else None
+    try:
+        mesh = load_mesh(path, data, max_abs_coordinate=MAX_ABS_COORDINATE)
+    except MeshFileError as exc:
+        return None, f"{exc.kind}: {exc.detail}"
+    return (mesh if len(mesh.faces) else None), ""
 
 
 def check_options(n_samples: int, fscore_threshold: float) -> None:
@@ -331,7 +328,6 @@ def evaluate(
     from tqdm import tqdm
 
     from aonet.data import ShapeNetDataset, load_sample_dir
-    from aonet.meshfile import MeshFileError
     from aonet.metrics import eval_mesh
 
     check_options(n_samples, fscore_threshold)
@@ -377,14 +373,11 @@ def evaluate(
                     continue
                 mesh = None
                 if data is not None:
-                    try:
-                        mesh = load_mesh(path, data)
-                    except MeshFileError as exc:
-                        problem = f"{exc.kind}: {exc.detail}"
+                    mesh, problem = _load_prediction(path, data)
                 scores = eval_mesh(
                     mesh, gt["pointcloud"], gt["normals"], gt["points"], gt["occupancies"],
                     n_samples=n_samples, seed=seed, fscore_threshold=fscore_threshold, check_inputs=False,
-                )  # fmt: skip  (checked above: _check_ground_truth, load_mesh)
+                )  # fmt: skip  (checked above: _check_ground_truth, _load_prediction)
                 rows[(synset, model)] = row_log.append({
                     "synset": synset, "category": dataset.category_names.get(synset, synset), "model": model,
                     "missing": path is None, "unreadable": bool(problem), "problem": " ".join(problem.split())[:300],

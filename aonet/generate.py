@@ -17,11 +17,11 @@ from typing import Any
 
 import numpy as np
 import torch
-import trimesh
 
 from aonet.errors import AonetError
 from aonet.extract import ExtractOptions
-from aonet.fileio import atomic_write_bytes, atomic_write_json
+from aonet.fileio import atomic_write_json
+from aonet.meshio import write_off
 
 TIMING_FIELDS = (
     "synset", "model", "vertices", "faces", "points_evaluated",
@@ -33,18 +33,6 @@ TIMING_FIELDS = (
 def mesh_path(out_dir: str | os.PathLike, synset: str, model: str) -> Path:
     """Where `generate` writes (and `evaluate` looks for) one shape's mesh: out/meshes/<synset>/<model>.off."""
     return Path(out_dir) / "meshes" / synset / f"{model}.off"
-
-
-def write_off(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
-    """Write a triangle mesh as ASCII OFF (ONet's format), vertices with 7 significant digits (~1e-7 here)."""
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    lines = [f"OFF\n{len(vertices)} {len(faces)} 0\n"]
-    if len(vertices):
-        lines.append(("%.7g %.7g %.7g\n" * len(vertices)) % tuple(vertices.ravel()))
-    if len(faces):
-        lines.append(("3 %d %d %d\n" * len(faces)) % tuple(faces.ravel()))
-    atomic_write_bytes(path, "".join(lines).encode())  # a crash never leaves a half-written mesh
 
 
 def _save_image(image: torch.Tensor, path: Path) -> None:

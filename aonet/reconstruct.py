@@ -31,6 +31,7 @@ from aonet.images import (
     prepare_image,
     to_tensor,
 )
+from aonet.meshio import export_mesh
 
 log = logging.getLogger(__name__)
 
@@ -367,25 +368,6 @@ class Reconstructor:
         return results  # type: ignore[return-value]
 
 
-MESH_FORMATS = ("obj", "ply", "off", "glb", "stl")
-
-
-def export_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, file_type: str | None = None) -> Path:
-    """Write a mesh atomically in one of MESH_FORMATS (from the suffix unless `file_type` is given)."""
-    from aonet.fileio import atomic_write_bytes
-
-    path = Path(path)
-    file_type = (file_type or path.suffix.lstrip(".")).lower()
-    if file_type not in MESH_FORMATS:
-        raise AonetError(f"{path}: mesh format must be one of {', '.join(MESH_FORMATS)}, got {file_type!r}")
-    if len(mesh.faces) == 0:
-        raise AonetError(f"{path.name}: the mesh is empty (no point is occupied at this threshold; "
-                         "try a lower --threshold or check the image framing)")
-    data = mesh.export(file_type=file_type)
-    atomic_write_bytes(path, data.encode() if isinstance(data, str) else data)
-    return path
-
-
 @dataclass
 class FileResult:
     """Outcome of one input of `reconstruct_files`: the written mesh, or the reason it failed."""
@@ -415,7 +397,7 @@ def reconstruct_files(
     Args:
         rec: the Reconstructor; paths: image files (see `expand_inputs` for folders and globs).
         out: output folder (created). Equal stems get _1, _2, ... suffixes.
-        file_type: one of MESH_FORMATS; category: route every image to this category's model.
+        file_type: one of `aonet.meshio.MESH_FORMATS`; category: route every image to this category's model.
         save_input: also write the framed network input as `<stem>_input.png`.
         progress: tqdm bar on stderr (for two or more files); on_result: called with each FileResult as it is done.
 

@@ -41,9 +41,9 @@ def breakdown(n_per_category: int = 1) -> dict[str, float]:
     """Mean seconds per shape of each step of `write_shape`, on synthetic shapes."""
     from PIL import Image
 
-    from aonet.data.build import normalize_mesh, occupancy, sample_surface
     from aonet.data.render import Renderer, choy_cameras
     from aonet.data.synthetic import FAMILIES, generate_shape
+    from aonet.geometry import inside, normalize_mesh, sample_surface
 
     totals = dict.fromkeys(
         ["generate", "occupancy 100k", "surface 100k", "render 24 views", "write files"], 0.0
@@ -57,7 +57,7 @@ def breakdown(n_per_category: int = 1) -> dict[str, float]:
             mesh, _, _ = normalize_mesh(generate_shape(name, 100 + i))
             t1 = time.perf_counter()
             points = rng.uniform(-0.55, 0.55, (100_000, 3)).astype(np.float16)
-            occ = occupancy(mesh, points.astype(np.float64))
+            occ = inside(mesh.vertices, mesh.faces, points.astype(np.float64), dtype="float64", fast=False)
             t2 = time.perf_counter()
             surface, normals = sample_surface(mesh, 100_000, rng)
             t3 = time.perf_counter()

@@ -43,7 +43,7 @@ def shapes_of(data: Path) -> list[tuple[str, str]]:
 @pytest.fixture
 def meshes(data, tmp_path) -> Path:
     """Predictions: each GT mesh shrunk by 5% (IoU 0.3-0.9: the shapes have thin parts), written by `write_off`."""
-    from aonet.generate import write_off
+    from aonet.meshio import write_off
 
     root = tmp_path / "gen"
     for synset, model in shapes_of(data):
@@ -93,7 +93,7 @@ def _index_out_of_range(path: Path) -> None:
 
 
 def _times_1e30(path: Path) -> None:
-    from aonet.generate import write_off
+    from aonet.meshio import write_off
 
     mesh = trimesh.load(path, force="mesh", process=False)
     write_off(trimesh.Trimesh(mesh.vertices * 1e30, mesh.faces, process=False), path)

@@ -9,9 +9,10 @@ import trimesh
 
 from aonet.cli import main
 from aonet.data import ShapeNetDataset, build_dataset, build_synthetic, collect_meshes, split_models
-from aonet.data.build import check_mesh, load_mesh, parse_shard
+from aonet.data.build import check_mesh, parse_shard
 from aonet.data.synthetic import FAMILIES, generate_shape
 from aonet.errors import AonetError
+from aonet.meshio import load_mesh
 
 SMALL = dict(n_views=2, img_size=64, n_points=2000, n_surface=1000, progress=False)
 

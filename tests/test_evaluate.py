@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import trimesh
 
 from aonet.evaluate import evaluate, format_table, read_rows, summarize
 
@@ -143,22 +142,6 @@ def test_eval_accepts_onet_layout_and_counts_missing_meshes(tiny_data, tmp_path)
     others = [r for k, r in rows.items() if k not in (missing, corrupt)]
     assert np.mean([r["iou"] for r in others]) > 0.5
     assert "missing files: 1" in (tmp_path / "eval" / "table.md").read_text()
-
-
-def test_off_round_trip(tmp_path):
-    from aonet.generate import write_off
-    from aonet.meshfile import read_off
-
-    box = trimesh.creation.box(extents=(0.3, 0.2, 0.1))
-    write_off(box, tmp_path / "a.off")
-    back = read_off(tmp_path / "a.off")
-    assert np.allclose(back.vertices, box.vertices, atol=1e-7) and np.array_equal(back.faces, box.faces)
-    box.export(tmp_path / "b.off")  # trimesh's own writer
-    assert np.array_equal(read_off(tmp_path / "b.off").faces, box.faces)
-    (tmp_path / "quad.off").write_text("OFF\n# a comment\n4 1 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n")
-    assert len(read_off(tmp_path / "quad.off").faces) == 2  # polygons go through trimesh
-    write_off(trimesh.Trimesh(), tmp_path / "empty.off")
-    assert len(read_off(tmp_path / "empty.off").faces) == 0
 
 
 def test_eval_errors(tiny_data, tmp_path):

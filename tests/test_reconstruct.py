@@ -15,7 +15,8 @@ from aonet.config import get_config
 from aonet.device import select_device
 from aonet.ensemble import load_manifest, write_manifest
 from aonet.errors import AonetError
-from aonet.reconstruct import Reconstructor, expand_inputs, export_mesh, reconstruct_files
+from aonet.meshio import export_mesh
+from aonet.reconstruct import Reconstructor, expand_inputs, reconstruct_files
 from aonet.router import Router, RouterConfig, load_router, save_router
 
 FAST = {"resolution0": 8, "upsampling_steps": 1}

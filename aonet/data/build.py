@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import point_cloud_utils as pcu
 import trimesh
 from PIL import Image
 
@@ -31,10 +30,9 @@ from aonet.data.render import IMAGE_DIR, Renderer, choy_cameras, input_frame_wor
 from aonet.data.splits import format_split_list
 from aonet.errors import AonetError
 from aonet.fileio import atomic_write_text
-from aonet.metrics import sample_surface
+from aonet.geometry import inside, normalize_mesh, sample_surface
+from aonet.meshio import MESH_EXTENSIONS, MeshFileError, load_mesh
 
-#: file extensions read as meshes (through trimesh)
-MESH_EXTENSIONS = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
 #: preferred file names when a model folder holds several meshes (ShapeNetCore v2, v1)
 _PREFERRED_NAMES = ("model_normalized", "model")
 
@@ -115,32 +113,6 @@ class _Job:
 
 
 # --------------------------------------------------------------------------------------------------- meshes
-def load_mesh(path: str | os.PathLike, up: Literal["y", "z"] = "y") -> trimesh.Trimesh:
-    """Read a mesh file (any format trimesh reads; scenes are flattened) and check it.
-
-    Args:
-        path: mesh file. up: its up axis; "z" rotates +z to +y.
-
-    Returns:
-        trimesh.Trimesh, unprocessed (vertices kept as stored, colours/textures kept).
-
-    Raises:
-        MeshError: unreadable, empty, non-finite vertices or zero surface area (the message says which).
-    """
-    if not Path(path).is_file():
-        raise MeshError("unreadable (no such file)")
-    try:
-        mesh = trimesh.load(str(path), force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types for bad files
-        raise MeshError(f"unreadable ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(mesh, trimesh.Trimesh):
-        raise MeshError("empty (no triangle geometry in the file)")
-    if up == "z":
-        mesh.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1.0, 0.0, 0.0]))
-    check_mesh(mesh)
-    return mesh
-
-
 def check_mesh(mesh: trimesh.Trimesh) -> None:
     """Raise MeshError unless `mesh` has faces, finite vertices and a positive surface area."""
     if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
@@ -153,41 +125,6 @@ def check_mesh(mesh: trimesh.Trimesh) -> None:
     extent = float(np.ptp(vertices[np.unique(mesh.faces)], axis=0).max())
     if extent <= 0 or not mesh.area > 1e-12 * extent**2:
         raise MeshError(f"zero surface area (area {mesh.area:.3g}, extent {extent:.3g})")
-
-
-def normalize_mesh(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, np.ndarray, float]:
-    """Centre the bounding box at the origin and scale its longest side to 1 (in place).
-
-    Returns:
-        (mesh, loc (3,) float64, scale float): the input frame is ``x_in = x_normalised * scale + loc``.
-    """
-    bounds = np.asarray(mesh.bounds)
-    loc = (bounds[0] + bounds[1]) / 2.0
-    scale = float((bounds[1] - bounds[0]).max())
-    mesh.apply_translation(-loc)
-    mesh.apply_scale(1.0 / scale)
-    return mesh, loc, scale
-
-
-def occupancy(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
-    """Inside test by the fast winding number: |w(p)| > 0.5.
-
-    The generalised winding number is ~1 inside a closed outward-oriented surface and ~0 outside, and degrades
-    gracefully for holes and self-intersections (overlapping parts give 2). The absolute value accepts
-    consistently inward-oriented meshes; inconsistent orientation within one part is not repaired.
-
-    Args:
-        mesh: trimesh.Trimesh (any topology). points: (N, 3) query points in the mesh's frame.
-
-    Returns:
-        (N,) bool, True inside.
-    """
-    winding = pcu.triangle_soup_fast_winding_number(
-        np.ascontiguousarray(mesh.vertices, dtype=np.float64),
-        np.ascontiguousarray(mesh.faces, dtype=np.int64),
-        np.ascontiguousarray(points, dtype=np.float64),
-    )
-    return np.abs(np.asarray(winding)) > 0.5
 
 
 # --------------------------------------------------------------------------------------------------- one shape
@@ -216,7 +153,8 @@ def write_shape(
 
     half = (1.0 + settings.padding) / 2.0
     points = rng_points.uniform(-half, half, (settings.n_points, 3)).astype(np.float16)
-    occ = occupancy(mesh, points.astype(np.float64))  # labels of the stored (rounded) points
+    # ground truth: the labels of the stored (rounded) points, in float64, every point tested (no grid shortcut)
+    occ = inside(mesh.vertices, mesh.faces, points.astype(np.float64), dtype="float64", fast=False)
     transform = {"loc": loc.astype(np.float32), "scale": np.float32(scale)}  # stored, float32
     np.savez(out_dir / "points.npz", points=points, occupancies=np.packbits(occ), **transform)
 
@@ -249,9 +187,10 @@ def _make_mesh(job: _Job, settings: BuildSettings) -> trimesh.Trimesh:
 
         _, name, index = job.source.split(":")
         mesh = generate_shape(name, int(index), seed=settings.seed)
-        check_mesh(mesh)
-        return mesh
-    return load_mesh(job.source, up=settings.up)
+    else:
+        mesh = load_mesh(job.source, up=settings.up)
+    check_mesh(mesh)
+    return mesh
 
 
 def _build_job(args: tuple[_Job, Path, BuildSettings]) -> tuple[_Job, str | None, float]:
@@ -273,7 +212,10 @@ def _build_job(args: tuple[_Job, Path, BuildSettings]) -> tuple[_Job, str | None
         return job, None, time.perf_counter() - start
     except Exception as exc:  # one bad mesh must never stop the run
         shutil.rmtree(tmp, ignore_errors=True)
-        reason = str(exc) if isinstance(exc, MeshError) else f"{type(exc).__name__}: {exc}"
+        if isinstance(exc, MeshFileError):
+            reason = exc.reason  # the summary names the file
+        else:
+            reason = str(exc) if isinstance(exc, MeshError) else f"{type(exc).__name__}: {exc}"
         return job, reason, time.perf_counter() - start
 
 
@@ -629,9 +571,6 @@ __all__ = [
     "build_synthetic",
     "check_mesh",
     "collect_meshes",
-    "load_mesh",
-    "normalize_mesh",
-    "occupancy",
     "parse_shard",
     "split_models",
     "write_shape",

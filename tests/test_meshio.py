@@ -1,4 +1,4 @@
-"""Strict mesh reading (aonet.meshfile): what it accepts equals what the previous reader and trimesh read; what
+"""Strict mesh reading and writing (aonet.meshio): what it accepts equals what the previous reader and trimesh read; what
 it refuses (cut files, bad indices, non-finite coordinates) is refused with the problem named."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from aonet.meshfile import MeshFileError, parse_off, read_mesh, read_off
+from aonet.meshio import MeshFileError, load_mesh, parse_off, read_off, write_off
 
 TRIANGLE = "0 0 0\n1 0 0\n0 1 0\n"
 
@@ -18,8 +18,6 @@ def sphere() -> trimesh.Trimesh:
 
 
 def test_reads_what_write_off_and_trimesh_write(sphere, tmp_path):
-    from aonet.generate import write_off
-
     write_off(sphere, tmp_path / "a.off")
     ours = read_off(tmp_path / "a.off")
     assert np.allclose(ours.vertices, sphere.vertices, atol=1e-7) and np.array_equal(ours.faces, sphere.faces)
@@ -73,8 +71,6 @@ def test_refuses_broken_files_naming_the_problem(text, kind, says, tmp_path):
 def test_every_cut_of_a_file_is_detected_but_inside_its_last_number(sphere, tmp_path):
     """Cut at every 97th byte: truncated (or a malformed partial line), never a smaller valid mesh. The one cut
     that no reader can see is inside the last index of the last face (a shorter, valid number)."""
-    from aonet.generate import write_off
-
     write_off(sphere, tmp_path / "a.off")
     data = (tmp_path / "a.off").read_bytes()
     last_line_start = data.rstrip(b"\n").rfind(b"\n") + 1
@@ -87,17 +83,76 @@ def test_every_cut_of_a_file_is_detected_but_inside_its_last_number(sphere, tmp_
 
 def test_other_formats_get_the_same_checks(sphere, tmp_path):
     sphere.export(tmp_path / "a.ply")
-    assert np.array_equal(read_mesh(tmp_path / "a.ply").faces, sphere.faces)
+    assert np.array_equal(load_mesh(tmp_path / "a.ply").faces, sphere.faces)
     bad = trimesh.Trimesh(sphere.vertices.copy(), sphere.faces, process=False)
     bad.vertices[5] = np.nan
     bad.export(tmp_path / "nan.ply")
     with pytest.raises(MeshFileError) as info:
-        read_mesh(tmp_path / "nan.ply")
+        load_mesh(tmp_path / "nan.ply")
     assert info.value.kind == "non_finite"
     (tmp_path / "junk.ply").write_bytes(b"ply\nformat nonsense\n")
     with pytest.raises(MeshFileError) as info:
-        read_mesh(tmp_path / "junk.ply")
+        load_mesh(tmp_path / "junk.ply")
     assert info.value.kind == "unreadable"
     with pytest.raises(MeshFileError) as info:
-        read_mesh(tmp_path / "missing.off")
+        load_mesh(tmp_path / "missing.off")
     assert info.value.kind == "unreadable" and "missing.off" in str(info.value)
+
+
+def test_off_round_trip(tmp_path):
+    box = trimesh.creation.box(extents=(0.3, 0.2, 0.1))
+    write_off(box, tmp_path / "a.off")
+    back = read_off(tmp_path / "a.off")
+    assert np.allclose(back.vertices, box.vertices, atol=1e-7) and np.array_equal(back.faces, box.faces)
+    box.export(tmp_path / "b.off")  # trimesh's own writer
+    assert np.array_equal(read_off(tmp_path / "b.off").faces, box.faces)
+    (tmp_path / "quad.off").write_text("OFF\n# a comment\n4 1 0\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n")
+    assert len(read_off(tmp_path / "quad.off").faces) == 2  # polygons go through trimesh
+    write_off(trimesh.Trimesh(), tmp_path / "empty.off")
+    assert len(read_off(tmp_path / "empty.off").faces) == 0
+
+
+def test_export_off_is_write_off_and_formats_round_trip(sphere, tmp_path):
+    """One OFF writer: export_mesh(..., "off") writes the bytes of write_off; every format it writes reads back."""
+    from aonet.errors import AonetError
+    from aonet.meshio import MESH_EXTENSIONS, MESH_FORMATS, export_mesh
+
+    write_off(sphere, tmp_path / "a.off")
+    assert export_mesh(sphere, tmp_path / "b.off").read_bytes() == (tmp_path / "a.off").read_bytes()
+    assert set(f".{f}" for f in MESH_FORMATS) < set(MESH_EXTENSIONS)
+    for fmt in MESH_FORMATS:
+        back = load_mesh(export_mesh(sphere, tmp_path / f"m.{fmt}"))
+        assert len(back.faces) == len(sphere.faces), fmt
+        np.testing.assert_allclose(back.vertices[back.faces], sphere.vertices[sphere.faces], atol=1e-6)  # same triangles
+    with pytest.raises(AonetError, match="empty"):
+        export_mesh(trimesh.Trimesh(), tmp_path / "e.off")
+
+
+def test_load_mesh_reads_every_listed_extension_and_the_up_axis(tmp_path):
+    """Each suffix of MESH_EXTENSIONS is read (.gltf with its buffer files beside it), as trimesh reads the file."""
+    from aonet.meshio import MESH_EXTENSIONS
+
+    box = trimesh.creation.box(extents=(0.2, 0.4, 0.6))
+    for ext in MESH_EXTENSIONS:
+        box.export(tmp_path / f"b{ext}")
+        ours = load_mesh(tmp_path / f"b{ext}")
+        theirs = trimesh.load(tmp_path / f"b{ext}", force="mesh", process=False)
+        assert np.array_equal(ours.vertices, theirs.vertices) and np.array_equal(ours.faces, theirs.faces), ext
+    np.testing.assert_allclose(load_mesh(tmp_path / "b.off", up="z").extents, [0.2, 0.6, 0.4])  # z-up -> y-up
+
+
+def test_load_mesh_errors_name_the_file(sphere, tmp_path):
+    write_off(sphere, tmp_path / "ok.off")
+    far = trimesh.Trimesh(sphere.vertices * 1e5, sphere.faces, process=False)
+    write_off(far, tmp_path / "far.off")
+    (tmp_path / "cut.off").write_bytes((tmp_path / "ok.off").read_bytes()[:500])
+    (tmp_path / "folder.ply").mkdir()
+    cases = {"missing.off": ("unreadable", "no such file"), "cut.off": ("truncated", "vertex lines"),
+             "folder.ply": ("unreadable", ""), "far.off": ("out_of_range", "more than 10000")}  # fmt: skip
+    for name, (kind, says) in cases.items():
+        with pytest.raises(MeshFileError) as info:
+            load_mesh(tmp_path / name, max_abs_coordinate=1e4)
+        assert info.value.kind == kind and says in str(info.value), name
+        assert str(tmp_path / name) in str(info.value) and info.value.reason == str(info.value).split(": ", 1)[1]
+    assert len(load_mesh(tmp_path / "far.off").faces) == len(sphere.faces)  # no bound unless asked
+    assert len(load_mesh(tmp_path / "x.off", b"OFF\n0 0 0\n").faces) == 0  # bytes already read; no faces is a mesh

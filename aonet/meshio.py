@@ -1,5 +1,6 @@
-"""Read predicted mesh files strictly: a file that is cut short, points at vertices it does not have or holds
-non-finite coordinates is an error with a name (`MeshFileError.kind`), never a silently different mesh.
+"""Mesh files: strict reading (`load_mesh`, `read_off`), ONet's OFF writer (`write_off`) and the export formats
+(`export_mesh`). A file that is cut short, points at vertices it does not have or holds non-finite coordinates
+is an error naming the file and the problem (`MeshFileError.kind`), never a silently different mesh.
 
 OFF is parsed here (numpy for the usual all-triangle file, a line-by-line reader for polygons, colours and the
 COFF/NOFF variants; polygons are split as trimesh splits them); other formats go through trimesh and get the
@@ -18,6 +19,15 @@ import numpy as np
 import trimesh
 
 from aonet.errors import AonetError
+from aonet.fileio import atomic_write_bytes
+
+MESH_EXTENSIONS = (".off", ".ply", ".obj", ".stl", ".glb", ".gltf")
+"""File suffixes that `load_mesh` reads (any case): OFF by the strict parser here, the others through trimesh (an
+.obj's materials and a .gltf's buffers are looked up beside the file). The order is the preference of
+`aonet.evaluate.find_mesh` when one shape has several files (ONet's .off first)."""
+
+MESH_FORMATS = ("obj", "ply", "off", "glb", "stl")
+"""Formats that `export_mesh` writes (a .gltf needs side files, so it is read but not written)."""
 
 MeshProblem = Literal["unreadable", "truncated", "bad_index", "non_finite", "out_of_range"]
 
@@ -39,6 +49,11 @@ class MeshFileError(AonetError):
     def __init__(self, path: str | os.PathLike, kind: MeshProblem, detail: str):
         super().__init__(f"{path}: {_LABELS[kind]} ({detail})")
         self.path, self.kind, self.detail = str(path), kind, detail
+
+    @property
+    def reason(self) -> str:
+        """The message without the file name: "<problem> (<detail>)", for lists that name the file already."""
+        return f"{_LABELS[self.kind]} ({self.detail})"
 
 
 def _int_tokens(tokens: list[str], path: str, what: str) -> list[int]:
@@ -91,8 +106,23 @@ def parse_off(text: str, path: str | os.PathLike = "<OFF>") -> tuple[np.ndarray,
         if mesh is not None:
             _check_arrays(*mesh, path)
             return mesh
-    lines = [line.split() for line in head[1].splitlines()] if len(head) > 1 else []
-    lines = [tokens for tokens in lines if tokens]
+    # line by line: polygons, per-face colours, variants, and every malformed file (for a precise error)
+    n_vertices, vertex_lines, face_lines = _off_sections(head[1] if len(head) > 1 else "", path)
+    vertices = _off_vertices(vertex_lines, path)
+    polygons = _off_polygons(face_lines, n_vertices, path)
+    if polygons and all(len(p) == 3 for p in polygons):
+        faces = np.array(polygons, dtype=np.int64)
+    else:
+        from trimesh.geometry import triangulate_quads
+
+        faces = np.asarray(triangulate_quads(polygons), dtype=np.int64).reshape(-1, 3)
+    _check_arrays(vertices, faces, path)
+    return vertices, faces
+
+
+def _off_sections(body_text: str, path: str) -> tuple[int, list[list[str]], list[list[str]]]:
+    """(vertex count, vertex lines, face lines) as token lists, from the OFF text after its keyword."""
+    lines = [tokens for tokens in (line.split() for line in body_text.splitlines()) if tokens]
     if not lines:
         raise MeshFileError(path, "truncated", "no vertex and face counts after the header")
     counts = _int_tokens(lines[0][:3], path, "counts line")
@@ -100,8 +130,6 @@ def parse_off(text: str, path: str | os.PathLike = "<OFF>") -> tuple[np.ndarray,
         raise MeshFileError(path, "unreadable", f"counts line: expected 'vertices faces edges', got {lines[0]}")
     n_vertices, n_faces = counts[0], counts[1]
     body = lines[1:]
-
-    # line by line: polygons, per-face colours, variants, and every malformed file (for a precise error)
     if len(body) < n_vertices:
         raise MeshFileError(path, "truncated", f"{len(body)} of {n_vertices} vertex lines")
     if len(body) < n_vertices + n_faces:
@@ -109,14 +137,23 @@ def parse_off(text: str, path: str | os.PathLike = "<OFF>") -> tuple[np.ndarray,
     if len(body) > n_vertices + n_faces:
         raise MeshFileError(path, "unreadable", f"{len(body) - n_vertices - n_faces} lines after the {n_faces} "
                                                 "faces its header announces")  # fmt: skip
+    return n_vertices, body[:n_vertices], body[n_vertices:]
+
+
+def _off_vertices(lines: list[list[str]], path: str) -> np.ndarray:
+    """(V, 3) float64 from the first three numbers of each vertex line."""
     try:
-        vertices = np.array([tokens[:3] for tokens in body[:n_vertices]], dtype=np.float64)
+        vertices = np.array([tokens[:3] for tokens in lines], dtype=np.float64)
     except ValueError:
-        bad = next(i for i, t in enumerate(body[:n_vertices]) if len(t) < 3 or not _all_float(t[:3]))
-        raise MeshFileError(path, "unreadable", f"vertex {bad}: expected x y z, got {' '.join(body[bad])!r}") from None
-    vertices = vertices.reshape(n_vertices, 3)
+        bad = next(i for i, t in enumerate(lines) if len(t) < 3 or not _all_float(t[:3]))
+        raise MeshFileError(path, "unreadable", f"vertex {bad}: expected x y z, got {' '.join(lines[bad])!r}") from None
+    return vertices.reshape(len(lines), 3)
+
+
+def _off_polygons(lines: list[list[str]], n_vertices: int, path: str) -> list[list[int]]:
+    """The vertex indices of each face line ("k i_1 ... i_k [colour]"), checked against the vertex count."""
     polygons: list[list[int]] = []
-    for i, tokens in enumerate(body[n_vertices:]):
+    for i, tokens in enumerate(lines):
         size = _int_tokens(tokens[:1], path, f"face {i}")[0]
         if size < 3 or len(tokens) < 1 + size:
             raise MeshFileError(path, "unreadable", f"face {i}: {' '.join(tokens)!r} is not 'k i_1 ... i_k', k >= 3")
@@ -128,14 +165,7 @@ def parse_off(text: str, path: str | os.PathLike = "<OFF>") -> tuple[np.ndarray,
         if min(polygon) < 0 or max(polygon) >= n_vertices:
             bad = min(polygon) if min(polygon) < 0 else max(polygon)
             raise MeshFileError(path, "bad_index", f"index {bad}, {n_vertices} vertices")
-    if polygons and all(len(p) == 3 for p in polygons):
-        faces = np.array(polygons, dtype=np.int64)
-    else:
-        from trimesh.geometry import triangulate_quads
-
-        faces = np.asarray(triangulate_quads(polygons), dtype=np.int64).reshape(-1, 3)
-    _check_arrays(vertices, faces, path)
-    return vertices, faces
+    return polygons
 
 
 def _parse_triangles(text: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -170,6 +200,8 @@ def _all_float(tokens: list[str]) -> bool:
 def _read_bytes(path: Path) -> bytes:
     try:
         return path.read_bytes()
+    except FileNotFoundError:
+        raise MeshFileError(path, "unreadable", "no such file") from None
     except OSError as exc:
         raise MeshFileError(path, "unreadable", exc.strerror or str(exc)) from exc
 
@@ -183,38 +215,15 @@ def _off_mesh(data: bytes, path: Path) -> trimesh.Trimesh:
     return trimesh.Trimesh(vertices, faces, process=False)
 
 
-def read_off(path: str | os.PathLike) -> trimesh.Trimesh:
-    """Read an OFF file strictly (`parse_off`) into an unprocessed trimesh (no merging or reordering).
-
-    Raises:
-        MeshFileError naming the file and the problem (an OS error reading it: kind "unreadable").
-    """
-    path = Path(path)
-    return _off_mesh(_read_bytes(path), path)
-
-
-def read_mesh(path: str | os.PathLike, data: bytes | None = None) -> trimesh.Trimesh:
-    """Read a mesh file (OFF strictly; .ply / .obj / .stl / .glb through trimesh) and check its arrays.
-
-    Args:
-        path: the file (its suffix picks the format); data: its bytes when already read.
-
-    Returns:
-        unprocessed trimesh.Trimesh, possibly without faces.
-
-    Raises:
-        MeshFileError: kinds as in `parse_off`; for trimesh formats, whatever trimesh refuses is "unreadable".
-    """
-    path = Path(path)
-    if data is None:
-        data = _read_bytes(path)
-    suffix = path.suffix.lower().lstrip(".")
-    if suffix == "off":
-        return _off_mesh(data, path)
+def _trimesh_mesh(data: bytes, path: Path) -> trimesh.Trimesh:
+    """A non-OFF file through trimesh (scenes flattened, nothing merged), with side files found beside `path`."""
     import io
 
+    from trimesh.resolvers import FilePathResolver
+
     try:
-        mesh = trimesh.load(io.BytesIO(data), file_type=suffix, force="mesh", process=False)
+        mesh = trimesh.load(io.BytesIO(data), file_type=path.suffix.lower().lstrip("."), force="mesh",
+                            process=False, resolver=FilePathResolver(str(path.absolute())))  # fmt: skip
     except Exception as exc:  # noqa: BLE001 — trimesh raises many kinds for corrupt files
         raise MeshFileError(path, "unreadable", f"{type(exc).__name__}: {exc}") from exc
     if not isinstance(mesh, trimesh.Trimesh):
@@ -225,6 +234,53 @@ def read_mesh(path: str | os.PathLike, data: bytes | None = None) -> trimesh.Tri
     return mesh
 
 
+def read_off(path: str | os.PathLike) -> trimesh.Trimesh:
+    """Read an OFF file strictly (`parse_off`) into an unprocessed trimesh (no merging or reordering).
+
+    Raises:
+        MeshFileError naming the file and the problem (an OS error reading it: kind "unreadable").
+    """
+    path = Path(path)
+    return _off_mesh(_read_bytes(path), path)
+
+
+def load_mesh(
+    path: str | os.PathLike,
+    data: bytes | None = None,
+    *,
+    up: Literal["y", "z"] = "y",
+    max_abs_coordinate: float | None = None,
+) -> trimesh.Trimesh:
+    """Read a mesh file strictly, unprocessed (vertices and faces as stored: no merging, no reorientation).
+
+    The one mesh reader of the package: the dataset builder reads its input meshes with it, evaluation its
+    predictions. A file without faces is returned as it is (evaluation scores it as an empty prediction, the
+    builder refuses it with `aonet.data.build.check_mesh`).
+
+    Args:
+        path: the file; its suffix picks the format (`MESH_EXTENSIONS`). data: its bytes when already read.
+        up: the file's up axis; "z" rotates +z to +y (ShapeNet's up), after the checks.
+        max_abs_coordinate: refuse a vertex with a larger |coordinate| (kind "out_of_range"); None: no bound.
+
+    Returns:
+        trimesh.Trimesh (V, 3) float64 vertices, (F, 3) faces, F possibly 0; colours / textures kept for the
+        trimesh formats.
+
+    Raises:
+        MeshFileError naming the file: kind "unreadable" (no such file, an OS error, not the format, malformed,
+            anything trimesh refuses), "truncated", "bad_index", "non_finite" (see `parse_off`), "out_of_range".
+    """
+    path = Path(path)
+    if data is None:
+        data = _read_bytes(path)
+    mesh = _off_mesh(data, path) if path.suffix.lower() == ".off" else _trimesh_mesh(data, path)
+    if max_abs_coordinate is not None:
+        check_coordinates(mesh, max_abs_coordinate, path)
+    if up == "z":
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, [1.0, 0.0, 0.0]))
+    return mesh
+
+
 def check_coordinates(mesh: trimesh.Trimesh, bound: float, path: str | os.PathLike) -> None:
     """Raise MeshFileError "out_of_range" when a vertex has |coordinate| > bound (see metrics.MAX_ABS_COORDINATE)."""
     vertices = np.asarray(mesh.vertices)
@@ -232,3 +288,42 @@ def check_coordinates(mesh: trimesh.Trimesh, bound: float, path: str | os.PathLi
         largest = float(np.abs(vertices).max())
         if not largest <= bound:
             raise MeshFileError(path, "out_of_range", f"|coordinate| up to {largest:.3g}, more than {bound:g}")
+
+
+# --------------------------------------------------------------------------------------------------- writing
+def write_off(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
+    """Write a triangle mesh (possibly empty) atomically as ASCII OFF (ONet's format), vertices with 7
+    significant digits (~1e-7 in the normalised frame)."""
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    lines = [f"OFF\n{len(vertices)} {len(faces)} 0\n"]
+    if len(vertices):
+        lines.append(("%.7g %.7g %.7g\n" * len(vertices)) % tuple(vertices.ravel()))
+    if len(faces):
+        lines.append(("3 %d %d %d\n" * len(faces)) % tuple(faces.ravel()))
+    atomic_write_bytes(path, "".join(lines).encode())  # a crash never leaves a half-written mesh
+
+
+def export_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, file_type: str | None = None) -> Path:
+    """Write a non-empty mesh atomically in one of `MESH_FORMATS` (from the suffix unless `file_type` is given);
+    OFF through `write_off`, the others through trimesh.
+
+    Returns:
+        the path written.
+
+    Raises:
+        AonetError: an unknown format, or a mesh without faces (the message suggests what to change).
+    """
+    path = Path(path)
+    file_type = (file_type or path.suffix.lstrip(".")).lower()
+    if file_type not in MESH_FORMATS:
+        raise AonetError(f"{path}: mesh format must be one of {', '.join(MESH_FORMATS)}, got {file_type!r}")
+    if len(mesh.faces) == 0:
+        raise AonetError(f"{path.name}: the mesh is empty (no point is occupied at this threshold; "
+                         "try a lower --threshold or check the image framing)")
+    if file_type == "off":
+        write_off(mesh, path)
+        return path
+    data = mesh.export(file_type=file_type)
+    atomic_write_bytes(path, data.encode() if isinstance(data, str) else data)
+    return path
