@@ -32,7 +32,7 @@ def main() -> None:
 
     import aonet
     from aonet.config import apply_overrides, get_config
-    from aonet.data import ShapeNetDataset, build_synthetic
+    from aonet.data import BuildSettings, ShapeNetDataset, build_synthetic
     from aonet.extract import ModelField, extract_mesh
     from aonet.metrics import inside_mesh, iou
     from aonet.training import train
@@ -40,8 +40,7 @@ def main() -> None:
     root = Path(args.out)
     data, run = root / "data", root / "run"
     if not (data / "metadata.yaml").exists():
-        build_synthetic(data, ["chair", "airplane", "table"], 8, n_views=4, img_size=137, n_points=20000,
-                        n_surface=20000, progress=False)
+        build_synthetic(data, ["chair", "airplane", "table"], 8, settings=BuildSettings(n_views=4, img_size=137, n_points=20000, n_surface=20000), progress=False)
     cfg = apply_overrides(get_config("onet"), [
         "train.amp=bf16", "train.batch_size=16", f"train.max_steps={args.steps}", f"train.validate_every={args.steps}",
         f"train.checkpoint_every={args.steps}", "data.workers=2", "train.val_points=20000"])

@@ -83,7 +83,7 @@ def breakdown(n_per_category: int = 1) -> dict[str, float]:
 def real_meshes(out: Path) -> tuple[list[float], float, str]:
     import pybullet_data
 
-    from aonet.data import build_dataset
+    from aonet.data import BuildSettings, build_dataset
 
     root = Path(pybullet_data.getDataPath())
     names = [
@@ -95,7 +95,7 @@ def real_meshes(out: Path) -> tuple[list[float], float, str]:
     out.mkdir(parents=True, exist_ok=True)
     listing.write_text("".join(f"{root / n}\n" for n in names))
     cpu = time.process_time()
-    summary = build_dataset(listing, out / "data", category="pybullet", up="z", progress=False)
+    summary = build_dataset(listing, out / "data", settings=BuildSettings(up="z"), category="pybullet", progress=False)
     cpu = time.process_time() - cpu
     return summary.shape_seconds, cpu / max(summary.built, 1), summary.report()
 

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from aonet.data import SYNSETS, build_synthetic
+    from aonet.data import SYNSETS, BuildSettings, build_synthetic
     from aonet.evaluate import format_table
     from aonet.experiment import run_cell
     from aonet.extract import ExtractOptions
@@ -60,8 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     data = out / "data"
     t0 = time.monotonic()
-    build_synthetic(data, list(SYNSETS), args.shapes, n_views=8, img_size=64, n_points=30_000, n_surface=30_000,
-                    workers=args.workers)
+    build_synthetic(data, list(SYNSETS), args.shapes, settings=BuildSettings(n_views=8, img_size=64, n_points=30_000, n_surface=30_000), workers=args.workers)
     print(f"data ready in {time.monotonic() - t0:.0f} s", flush=True)
     synsets = sorted(SYNSETS.values())
     cells = {}

@@ -161,14 +161,13 @@ def bench_data(args) -> float:
     """Samples/s of ShapeNetDataset (224 px, 2048 points, random view) through a DataLoader."""
     from torch.utils.data import DataLoader
 
-    from aonet.data import ShapeNetDataset, build_synthetic
+    from aonet.data import BuildSettings, ShapeNetDataset, build_synthetic
     from aonet.training import StepBatchSampler, _TrainItems
 
     root = Path(args.data_root) if args.data_root else Path(tempfile.gettempdir()) / "aonet_bench_data"
     if not (root / "metadata.yaml").is_file():
         print(f"building a synthetic set at {root} (137 px, 24 views, 100k points: ONet's sizes) ...", flush=True)
-        build_synthetic(root, ["chair", "table", "car", "airplane"], 8, n_views=24, img_size=137,
-                        n_points=100_000, n_surface=10_000, workers=1, progress=False)
+        build_synthetic(root, ["chair", "table", "car", "airplane"], 8, settings=BuildSettings(n_views=24, img_size=137, n_points=100_000, n_surface=10_000), workers=1, progress=False)
     ds = ShapeNetDataset(root, "train", img_size=args.img, n_points=args.points, random_view=True)
     n_batches = max(2, args.data_batches)
     sampler = StepBatchSampler(len(ds), args.batch, 0, 0, n_batches + 1)
@@ -188,13 +187,12 @@ def bench_data(args) -> float:
 def loss_curves(steps: int) -> dict[str, list[float]]:
     """fp32 vs bf16 + channels-last loss curves of the tiny preset on a tiny synthetic set (same seed)."""
     from aonet.config import get_config
-    from aonet.data import build_synthetic
+    from aonet.data import BuildSettings, build_synthetic
     from aonet.training import read_log, train
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "data"
-        build_synthetic(root, ["chair", "table"], 6, n_views=4, img_size=64, n_points=5000, n_surface=1000,
-                        progress=False)
+        build_synthetic(root, ["chair", "table"], 6, settings=BuildSettings(n_views=4, img_size=64, n_points=5000, n_surface=1000), progress=False)
         curves = {}
         for name, amp, cl in (("fp32", "none", False), ("bf16-cl", "bf16", True)):
             cfg = get_config("tiny")

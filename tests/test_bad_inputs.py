@@ -48,10 +48,9 @@ def world(tmp_path_factory) -> dict[str, Path]:
     with torch.no_grad():
         model.decoder.fc_out.bias.fill_(-0.5)  # a non-empty mesh at FAST resolution
     aonet.save_model(model, root / "run", config=get_config("tiny"))
-    from aonet.data import build_synthetic
+    from aonet.data import BuildSettings, build_synthetic
 
-    build_synthetic(root / "data", ["chair"], 2, n_views=1, img_size=32, n_points=1000, n_surface=500,
-                    progress=False)
+    build_synthetic(root / "data", ["chair"], 2, settings=BuildSettings(n_views=1, img_size=32, n_points=1000, n_surface=500), progress=False)
     images = root / "images"
     images.mkdir()
     for name, colour in (("a", (200, 30, 30)), ("b", (30, 30, 200)), ("c", (30, 160, 30))):

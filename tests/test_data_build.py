@@ -1,5 +1,6 @@
 """The dataset builder: mesh collections, bad meshes, resuming, sharding, the synthetic set and the CLI."""
 
+import dataclasses
 import os
 from pathlib import Path
 
@@ -8,12 +9,20 @@ import pytest
 import trimesh
 
 from aonet.cli import main
-from aonet.data import ShapeNetDataset, build_dataset, build_synthetic, collect_meshes, split_models
+from aonet.data import (
+    BuildSettings,
+    ShapeNetDataset,
+    build_dataset,
+    build_synthetic,
+    collect_meshes,
+    split_models,
+)
 from aonet.data.build import check_mesh, load_mesh, parse_shard
 from aonet.data.synthetic import FAMILIES, generate_shape
 from aonet.errors import AonetError
 
-SMALL = dict(n_views=2, img_size=64, n_points=2000, n_surface=1000, progress=False)
+SMALL_SETTINGS = BuildSettings(n_views=2, img_size=64, n_points=2000, n_surface=1000)
+SMALL = dict(settings=SMALL_SETTINGS, progress=False)
 
 
 def write_meshes(folder: Path) -> None:
@@ -157,8 +166,9 @@ def test_synthetic_shapes_are_deterministic_and_varied():
 
 
 def test_synthetic_build_is_deterministic(tmp_path):
-    a = build_synthetic(tmp_path / "a", ["sofa"], 2, seed=5, **SMALL)
-    b = build_synthetic(tmp_path / "b", ["sofa"], 2, seed=5, **SMALL)
+    seeded = dataclasses.replace(SMALL_SETTINGS, seed=5)
+    a = build_synthetic(tmp_path / "a", ["sofa"], 2, seeded, progress=False)
+    b = build_synthetic(tmp_path / "b", ["sofa"], 2, seeded, progress=False)
     assert a.built == b.built == 2
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
     assert len(files) > 10
@@ -242,7 +252,7 @@ def test_build_real_meshes_from_pybullet_data(tmp_path):
     listing = tmp_path / "list.txt"
     listing.write_text("".join(f"{root / n}\n" for n in names if (root / n).is_file()))
     summary = build_dataset(
-        listing, tmp_path / "out", category="pybullet", up="z", n_views=24, progress=False
+        listing, tmp_path / "out", BuildSettings(n_views=24, up="z"), category="pybullet", progress=False
     )
     print(summary.report())
     assert summary.built >= 0.9 * summary.total, summary.report()

@@ -10,7 +10,14 @@ import yaml
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from aonet.data import SYNSETS, ShapeNetDataset, build_synthetic, load_sample_dir, resolve_category
+from aonet.data import (
+    SYNSETS,
+    BuildSettings,
+    ShapeNetDataset,
+    build_synthetic,
+    load_sample_dir,
+    resolve_category,
+)
 from aonet.errors import AonetError
 
 N_POINTS = 4000
@@ -19,9 +26,7 @@ N_POINTS = 4000
 @pytest.fixture(scope="module")
 def root(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("shapenet") / "data"
-    summary = build_synthetic(
-        out, ["chair", "03636649"], 3, seed=1, n_views=3, n_points=N_POINTS, n_surface=3000, progress=False
-    )
+    summary = build_synthetic(out, ["chair", "03636649"], 3, settings=BuildSettings(seed=1, n_views=3, n_points=N_POINTS, n_surface=3000), progress=False)
     assert summary.built == 6 and not summary.failed
     return out
 

@@ -13,10 +13,10 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory) -> Path:
-    from aonet.data import build_synthetic
+    from aonet.data import BuildSettings, build_synthetic
 
     root = tmp_path_factory.mktemp("exp_data")
-    build_synthetic(root, ["chair", "table"], 4, n_views=4, img_size=64, n_points=5000, n_surface=2000, progress=False)
+    build_synthetic(root, ["chair", "table"], 4, settings=BuildSettings(n_views=4, img_size=64, n_points=5000, n_surface=2000), progress=False)
     return root
 
 

@@ -16,7 +16,7 @@ from test_checkpoint import OnetModel
 
 import aonet
 from aonet.convert import KEY_MAP, _map_key, _onet_key
-from aonet.data import ShapeNetDataset, build_dataset
+from aonet.data import BuildSettings, ShapeNetDataset, build_dataset
 from aonet.data.splits import format_split_list, read_split_list
 from aonet.errors import AonetError
 
@@ -48,7 +48,7 @@ def built(tmp_path_factory) -> Path:
     trimesh.creation.capsule(radius=0.2, height=0.6).export(src / "lamp" / "pill.obj")
     trimesh.creation.annulus(r_min=0.2, r_max=0.5, height=0.3).export(src / "lamp" / "ring.obj")
     out = tmp_path_factory.mktemp("built") / "data"
-    summary = build_dataset(src, out, n_views=2, img_size=64, n_points=2000, n_surface=1000, progress=False)
+    summary = build_dataset(src, out, settings=BuildSettings(n_views=2, img_size=64, n_points=2000, n_surface=1000), progress=False)
     assert summary.built == 6 and not summary.failed
     return out
 

@@ -308,6 +308,68 @@ def _not_a_mesh(path: Path) -> str:
     return f"not a mesh file ({', '.join(MESH_EXTENSIONS)})"
 
 
+def _collect_folder(source: Path, category: str | None, skip: list[tuple[str, str]]) -> list[tuple[str, str, Path]]:
+    """`collect_meshes` for a folder: loose mesh files go to `category` (default: the folder's name), each
+    subfolder is a category (`_collect_category`); other entries are appended to `skip`."""
+    entries: list[tuple[str, str, Path]] = []
+    loose = category or source.name
+    for entry in sorted(source.iterdir()):
+        if _is_mesh(entry):
+            entries.append((_category_id(loose), entry.stem, entry))
+        elif entry.name.startswith("."):
+            continue
+        elif entry.is_dir():
+            entries += _collect_category(entry, skip)
+        else:
+            skip.append((str(entry), _not_a_mesh(entry)))
+    return entries
+
+
+def _collect_category(folder: Path, skip: list[tuple[str, str]]) -> list[tuple[str, str, Path]]:
+    """The models of one category folder: its mesh files (named by stem) and model subfolders (named by the
+    subfolder, mesh found by `_pick_mesh`); other entries, or an empty folder, are appended to `skip`."""
+    cat = _category_id(folder.name)
+    items = [item for item in sorted(folder.iterdir()) if not item.name.startswith(".")]
+    if not items:
+        skip.append((str(folder), _not_a_mesh(folder)))
+    entries: list[tuple[str, str, Path]] = []
+    for item in items:
+        if _is_mesh(item):
+            entries.append((cat, item.stem, item))
+        elif item.is_dir() and (mesh := _pick_mesh(item)):
+            entries.append((cat, item.name, mesh))
+        else:
+            skip.append((str(item), _not_a_mesh(item)))
+    return entries
+
+
+def _collect_list(source: Path, category: str | None) -> list[tuple[str, str, Path]]:
+    """`collect_meshes` for a list file: ``PATH`` or ``CATEGORY<TAB>PATH`` per line, '#' comments."""
+    entries: list[tuple[str, str, Path]] = []
+    for lineno, line in enumerate(source.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        cat, _, path = line.rpartition("\t")
+        path = Path(path.strip())
+        if not path.is_absolute():
+            path = source.parent / path
+        if path.suffix.lower() not in MESH_EXTENSIONS:
+            raise AonetError(f"{source}:{lineno}: {path} is not a mesh file ({', '.join(MESH_EXTENSIONS)})")
+        cat = cat.strip() or category or "meshes"
+        entries.append((_category_id(cat), path.stem, path))
+    return entries
+
+
+def _check_unique(entries: list[tuple[str, str, Path]]) -> None:
+    """Refuse a (category, model id) that two meshes would both be built into."""
+    seen: dict[tuple[str, str], Path] = {}
+    for cat, model, path in entries:
+        if (cat, model) in seen:
+            raise AonetError(f"model id {cat}/{model} used twice: {seen[cat, model]} and {path}")
+        seen[cat, model] = path
+
+
 def collect_meshes(
     source: str | os.PathLike, category: str | None = None, ignored: list[tuple[str, str]] | None = None
 ) -> list[tuple[str, str, Path]]:
@@ -328,50 +390,12 @@ def collect_meshes(
     source = Path(source)
     if not source.exists():
         raise FileNotFoundError(f"{source}: no such mesh folder or list file")
-    entries: list[tuple[str, str, Path]] = []
-    if source.is_dir():
-        loose = category or source.name
-        skip = ignored if ignored is not None else []
-        for entry in sorted(source.iterdir()):
-            if _is_mesh(entry):
-                entries.append((_category_id(loose), entry.stem, entry))
-            elif entry.is_dir() and not entry.name.startswith("."):
-                cat = _category_id(entry.name)
-                items = [item for item in sorted(entry.iterdir()) if not item.name.startswith(".")]
-                for item in items:
-                    if _is_mesh(item):
-                        entries.append((cat, item.stem, item))
-                    elif item.is_dir() and (mesh := _pick_mesh(item)):
-                        entries.append((cat, item.name, mesh))
-                    else:
-                        skip.append((str(item), _not_a_mesh(item)))
-                if not items:
-                    skip.append((str(entry), _not_a_mesh(entry)))
-            elif not entry.name.startswith("."):
-                skip.append((str(entry), _not_a_mesh(entry)))
-    else:
-        for lineno, line in enumerate(source.read_text().splitlines(), 1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            cat, _, path = line.rpartition("\t")
-            path = Path(path.strip())
-            if not path.is_absolute():
-                path = source.parent / path
-            if path.suffix.lower() not in MESH_EXTENSIONS:
-                raise AonetError(
-                    f"{source}:{lineno}: {path} is not a mesh file ({', '.join(MESH_EXTENSIONS)})"
-                )
-            cat = cat.strip() or category or "meshes"
-            entries.append((_category_id(cat), path.stem, path))
+    skip = ignored if ignored is not None else []
+    entries = _collect_folder(source, category, skip) if source.is_dir() else _collect_list(source, category)
     if not entries:
         extra = f"; ignored {', '.join(f'{p} ({why})' for p, why in skip[:3])}" if source.is_dir() and skip else ""
         raise AonetError(f"{source}: no mesh files ({', '.join(MESH_EXTENSIONS)}) found{extra}")
-    seen: dict[tuple[str, str], Path] = {}
-    for cat, model, path in entries:
-        if (cat, model) in seen:
-            raise AonetError(f"model id {cat}/{model} used twice: {seen[cat, model]} and {path}")
-        seen[cat, model] = path
+    _check_unique(entries)
     return entries
 
 
@@ -510,18 +534,12 @@ def _collect(results, summary: BuildSummary, bar) -> None:
 def build_dataset(
     meshes: str | os.PathLike,
     out: str | os.PathLike,
+    settings: BuildSettings | None = None,
     *,
     category: str | None = None,
-    n_views: int = 24,
-    img_size: int = 137,
-    n_points: int = 100_000,
-    n_surface: int = 100_000,
     workers: int = 1,
     shard: tuple[int, int] = (0, 1),
-    seed: int = 0,
     splits: Sequence[float] = (0.7, 0.1, 0.2),
-    up: Literal["y", "z"] = "y",
-    supersample: int = 2,
     progress: bool = True,
 ) -> BuildSummary:
     """Build ONet's layout at `out` from a folder or list file of meshes (see `collect_meshes`).
@@ -532,27 +550,19 @@ def build_dataset(
 
     Args:
         meshes: mesh folder or list file. out: dataset root.
+        settings: what to write per shape, and the input meshes' up axis (default: ONet's, `BuildSettings()`).
         category: category of mesh files lying directly in a `meshes` folder or of list lines without one.
-        n_views, img_size, n_points, n_surface, seed, up, supersample: see `BuildSettings`.
         workers: processes. shard: (i, n). splits: train/val/test fractions. progress: show a progress bar.
 
     Returns:
         BuildSummary (failed meshes named with their reasons).
     """
+    settings = settings or BuildSettings()
+    _check_settings(settings)
     ignored: list[tuple[str, str]] = []
     entries = collect_meshes(meshes, category, ignored)
     jobs = [_Job(cat, model, str(path)) for cat, model, path in entries]
     names = {cat: NAMES.get(cat, cat) for cat, _, _ in entries}
-    settings = BuildSettings(
-        n_points=n_points,
-        n_surface=n_surface,
-        n_views=n_views,
-        img_size=img_size,
-        seed=seed,
-        up=up,
-        supersample=supersample,
-    )
-    _check_settings(settings)
     summary = run_jobs(
         jobs, out, settings, names=names, workers=workers, shard=shard, splits=splits, progress=progress
     )
@@ -564,29 +574,27 @@ def build_synthetic(
     out: str | os.PathLike,
     categories: Sequence[str] | None = None,
     shapes_per_category: int = 50,
-    seed: int = 0,
-    n_views: int = 24,
-    img_size: int = 137,
-    n_points: int = 100_000,
-    n_surface: int = 100_000,
-    workers: int = 1,
+    settings: BuildSettings | None = None,
     *,
+    workers: int = 1,
     shard: tuple[int, int] = (0, 1),
     splits: Sequence[float] = (0.7, 0.1, 0.2),
-    supersample: int = 2,
     progress: bool = True,
 ) -> BuildSummary:
     """Build the procedural 13-category set (`aonet.data.synthetic`) into ONet's layout at `out`.
 
-    Deterministic: shape j of category c depends only on (seed, c, j); every file is a function of the
+    Deterministic: shape j of category c depends only on (settings.seed, c, j); every file is a function of the
     arguments. Model ids are ``<name>_<jjjj>``, category folders the synset ids.
 
     Args:
         categories: names or synset ids (default: all 13). shapes_per_category: shapes per category.
-        The rest as in `build_dataset`.
+        settings: what to write per shape (default: ONet's, `BuildSettings()`; `up` is not used: the shapes are
+            made y-up). The rest as in `build_dataset`.
     """
     from aonet.data.synthetic import FAMILIES
 
+    settings = settings or BuildSettings()
+    _check_settings(settings)
     categories = list(categories) if categories else list(SYNSETS)
     names: dict[str, str] = {}
     jobs = []
@@ -597,15 +605,6 @@ def build_synthetic(
             raise AonetError(f"no synthetic family for category {cat!r}: choose from {', '.join(FAMILIES)}")
         names[synset] = name
         jobs += [_Job(synset, f"{name}_{j:04d}", f"synthetic:{name}:{j}") for j in range(shapes_per_category)]
-    settings = BuildSettings(
-        n_points=n_points,
-        n_surface=n_surface,
-        n_views=n_views,
-        img_size=img_size,
-        seed=seed,
-        supersample=supersample,
-    )
-    _check_settings(settings)
     return run_jobs(
         jobs, out, settings, names=names, workers=workers, shard=shard, splits=splits, progress=progress
     )
