@@ -277,6 +277,14 @@ def _read_prediction(path: Path | None) -> tuple[bytes | None, str, str]:
     return data, hashlib.sha1(data).hexdigest(), ""
 
 
+def evaluation_settings(data_root: str | os.PathLike, split: str, *, n_samples: int, seed: int,
+                        fscore_threshold: float) -> dict[str, Any]:
+    """What an evaluation's rows depend on, as `evaluate` records it in OUT/eval_settings.json (a rerun with other
+    settings is refused unless it overwrites)."""
+    return {"data": str(Path(data_root).resolve()), "split": split, "n_samples": int(n_samples), "seed": int(seed),
+            "fscore_threshold": float(fscore_threshold)}
+
+
 def evaluate(
     meshes_dir: str | os.PathLike,
     data_root: str | os.PathLike,
@@ -341,8 +349,7 @@ def evaluate(
     shapes = [dataset.models[i] for i in dataset.first_per_category(limit)]
     if not shapes:
         raise AonetError(f"{data_root}: split {split!r} has no shapes")
-    settings = {"data": str(Path(data_root).resolve()), "split": split, "n_samples": int(n_samples),
-                "seed": int(seed), "fscore_threshold": float(fscore_threshold)}  # fmt: skip
+    settings = evaluation_settings(data_root, split, n_samples=n_samples, seed=seed, fscore_threshold=fscore_threshold)
     out = Path(out_dir)
     rows: dict[tuple[str, str], dict[str, Any]] = {}
     skipped: dict[str, str] = {}

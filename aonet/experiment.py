@@ -25,15 +25,18 @@ import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from aonet.errors import AonetError
+
+if TYPE_CHECKING:
+    from aonet.extract import ExtractOptions
 
 log = logging.getLogger("aonet.experiment")
 
 #: published numbers (paper Tables I-II, ONet's paper and README), shipped with the package
 PAPER_TABLES = Path(__file__).resolve().parent / "resources" / "paper_tables.csv"
-#: published ablation IoUs (paper Table III; REFERENCE §6): mean IoU over the 13 classes
+#: published ablation IoUs (Salvi et al., IJCNN 2020, Table III): mean IoU over the 13 classes
 PUBLISHED_ABLATIONS = {
     "adain (per category)": 0.579,
     "all-class attn12": 0.574,
@@ -79,40 +82,33 @@ def run_cell(
     preset: str,
     overrides: Sequence[str],
     max_steps: int | None,
-    generate_options: Any,
+    generate_options: ExtractOptions | None,
     limit: int | None,
     progress: bool,
 ) -> dict[str, Any]:
-    """Train (or resume), generate on test and evaluate one cell; cached in cells/<cell>.json."""
+    """Train (or resume), generate on test and evaluate one cell (`aonet.variant.run_variant`); cached in
+    cells/<cell>.json, so a finished cell is not run again."""
     from aonet.config import apply_overrides, get_config
-    from aonet.evaluate import evaluate
-    from aonet.generate import generate
-    from aonet.training import train
+    from aonet.fileio import atomic_write_json
+    from aonet.variant import VariantDirs, run_variant
 
     name = _cell_name(category, variant)
     cell_file = out_dir / "cells" / f"{name}.json"
     if cell_file.is_file():
         return json.loads(cell_file.read_text())
-    run_dir = out_dir / "runs" / category / variant
     cfg = apply_overrides(get_config(f"{preset}+{variant}"), overrides)
     cfg.data.root = str(data_root)
     cfg.data.categories = tuple(train_categories)
     if max_steps is not None:
         cfg.train.max_steps = max_steps
-    log.info(f"[{name}] training ({cfg.name}) -> {run_dir}")
-    train(cfg, run_dir, resume=True, progress=progress)
-    log.info(f"[{name}] generating and evaluating the test split")
-    gen_dir = out_dir / "gen" / name
-    generate(run_dir, data_root, "test", gen_dir, categories=list(eval_categories), options=generate_options,
-             device=cfg.train.device, limit=limit, progress=progress)
-    summary = evaluate(gen_dir, data_root, "test", out_dir / "eval" / name, categories=list(eval_categories),
-                       limit=limit, progress=progress)
+    dirs = VariantDirs(run=out_dir / "runs" / category / variant, gen=out_dir / "gen" / name,
+                       eval=out_dir / "eval" / name)
+    done = run_variant(cfg, dirs, split="test", categories=list(eval_categories), extract=generate_options,
+                       limit=limit, progress=progress, label=name)
     result = {
-        "cell": name, "category": category, "variant": variant, "run_dir": str(run_dir),
-        "val_iou": _val_score(run_dir), "test": summary["categories"], "test_mean": summary["mean"],
+        "cell": name, "category": category, "variant": variant, "run_dir": str(dirs.run),
+        "val_iou": _val_score(dirs.run), "test": done.evaluation["categories"], "test_mean": done.evaluation["mean"],
     }
-    from aonet.fileio import atomic_write_json
-
     atomic_write_json(cell_file, result)
     return result
 
@@ -128,7 +124,7 @@ def run_experiment(
     preset: str = "onet",
     overrides: Sequence[str] = (),
     max_steps: int | None = None,
-    generate_options: Any = None,
+    generate_options: ExtractOptions | None = None,
     limit: int | None = None,
     router: str | os.PathLike | None = None,
     progress: bool = True,

@@ -1,12 +1,12 @@
-"""`aonet quickstart`: from nothing to a report in about 10 minutes on 2 idle CPU cores, offline.
+"""`aonet quickstart`: from nothing to a report in minutes on a CPU, offline (timings: BENCHMARKS.md).
 
 Builds a small procedural set (`aonet.data.build_synthetic`), trains a no-attention and an attention (attn12)
 model on it for a fixed number of steps (a small model, 64 px images), reconstructs the test images
 (`aonet.generate`), scores them (`aonet.evaluate`) and writes report.md / report.html with the table and one PNG
 grid per test shape: input | ground truth | each model's mesh. Training is measured in steps, so the result does
 not depend on how busy the machine is; a per-model time cap is only a safety limit, and a model it stops is
-reported as degraded (in the log and in the report). Every stage resumes if the folder is reused; a model stopped
-short is trained on to its steps by the next run.
+reported as degraded (in the log and in the report). Every stage resumes if the folder is reused
+(`aonet.variant.run_variant`); a model stopped short is trained on to its steps by the next run.
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ import json
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 log = logging.getLogger("aonet.quickstart")
 
@@ -31,12 +32,11 @@ MODEL_OVERRIDES = (
 
 @dataclass
 class QuickstartSettings:
-    """Sizes of the quickstart run (defaults: about 10 minutes on 2 idle cores, see BENCHMARKS.md)."""
+    """Sizes of the quickstart run (the defaults' time on a CPU: BENCHMARKS.md)."""
 
     categories: tuple[str, ...] = ("airplane", "chair", "table")
     shapes_per_category: int = 80
-    """Split 70/10/20 by the builder: 56 train, 8 val, 16 test shapes per category. Fewer shapes overfit: with 12
-    (8 train) the test IoU stops rising after ~1,000 steps however long the model trains."""
+    """Split 70/10/20 by the builder: 56 train, 8 val, 16 test shapes per category (far fewer overfit)."""
     n_views: int = 8
     img_size: int = 64
     n_points: int = 20_000
@@ -63,23 +63,30 @@ FAST = QuickstartSettings(
 """Settings for tests and smoke runs (seconds, meaningless numbers)."""
 
 
+DATA_FIELDS = ("categories", "shapes_per_category", "n_views", "img_size", "n_points", "n_surface")
+"""The settings the data set is built from: a folder built with other ones is refused (its finished shapes would
+be kept as they are, mixing the two)."""
+
+
 def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | None = None, *,
                    progress: bool = True) -> Path:
     """Build data, train, reconstruct, evaluate, report. Returns the path of report.html.
 
-    Layout: out_dir/{data, runs/<variant>, gen/<variant>, eval/<variant>, grids/*.png, report.md, report.html}.
+    Layout: out_dir/{data, runs/<variant>, gen/<variant>, eval/<variant>, grids/*.png, report.md, report.html,
+    quickstart.json (the settings)}. A rerun into the same folder resumes every stage (`aonet.variant`); other
+    data settings (`DATA_FIELDS`) are refused, other evaluation or extraction settings redo those stages.
+
+    Raises:
+        AonetError: `out_dir` holds a quickstart built with other data settings.
     """
-    from aonet.config import apply_overrides, get_config
-    from aonet.data import build_synthetic
-    from aonet.evaluate import evaluate, format_table
+    from aonet.data import BuildSettings, build_synthetic
+    from aonet.evaluate import format_table
     from aonet.extract import ExtractOptions
-    from aonet.generate import generate
-    from aonet.report import write_report, write_shape_grids
-    from aonet.training import train
+    from aonet.variant import VariantDirs, run_variant
 
     s = settings or QuickstartSettings()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    _check_folder(out, s)
     t0 = time.monotonic()
 
     def stage(msg: str) -> None:
@@ -87,67 +94,90 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
 
     data = out / "data"
     stage(f"building {s.shapes_per_category} synthetic shapes x {len(s.categories)} categories -> {data}")
-    build_synthetic(data, list(s.categories), s.shapes_per_category, n_views=s.n_views, img_size=s.img_size,
-                    n_points=s.n_points, n_surface=s.n_surface, progress=progress)
+    build_synthetic(data, list(s.categories), s.shapes_per_category, progress=progress,
+                    settings=BuildSettings(n_views=s.n_views, img_size=s.img_size, n_points=s.n_points,
+                                           n_surface=s.n_surface))
     gens, tables, scores = {}, {}, {}
     warnings: list[str] = []
+    extract = ExtractOptions(resolution0=s.resolution0, upsampling_steps=s.upsampling_steps, bf16=False)
     for variant in s.variants:
-        cfg = apply_overrides(get_config(f"tiny+{variant}"), [*MODEL_OVERRIDES, *s.overrides])
-        cfg.data.root = str(data)
-        cfg.data.img_size = s.img_size
-        cfg.train.max_steps, cfg.train.max_time = s.max_steps, s.train_seconds
-        cfg.train.validate_every = cfg.train.checkpoint_every = s.validate_every
-        run = out / "runs" / variant
-        trained = _read_summary(run)
-        retrain = trained is None or trained["step"] < s.max_steps  # new, or stopped short by an earlier run
-        if retrain:
-            limit = f"safety limit {s.train_seconds:g} s" if s.train_seconds > 0 else "no time limit"
-            stage(f"training '{variant}' for {s.max_steps} steps ({limit}) -> {run}")
-            train(cfg, run, resume=True, progress=progress)
-            trained = _read_summary(run)
-            assert trained is not None, f"{run}: training wrote no summary"
-        else:
-            stage(f"'{variant}' already trained ({trained['step']} steps) in {run}")
         label = "no attention" if variant == "none" else f"attention ({variant})"
-        if trained["step"] < s.max_steps:
-            warning = (f"'{label}' trained only {trained['step']} of its {s.max_steps} steps: the {s.train_seconds:g} s "
-                       f"safety limit stopped it (a busy or slow machine), so its result is degraded and not the demo's. "
-                       f"Run the same command again to finish its training, or raise --train-seconds.")
+        cfg = _train_config(s, variant, data)
+        dirs = VariantDirs(run=out / "runs" / variant, gen=out / "gen" / variant, eval=out / "eval" / variant)
+        stage(f"'{variant}': {s.max_steps} training steps, then the test images reconstructed and scored")
+        done = run_variant(cfg, dirs, extract=extract, n_samples=s.eval_samples, progress=progress, label=variant)
+        if not done.complete:
+            warning = _degraded_warning(label, done.trained["step"], s)
             log.warning(f"aonet quickstart: WARNING: {warning}")
             warnings.append(warning)
-        stage(f"reconstructing the test images with '{variant}'")
-        gen = out / "gen" / variant
-        options = ExtractOptions(resolution0=s.resolution0, upsampling_steps=s.upsampling_steps, bf16=False)
-        generate(run, data, "test", gen, options=options, overwrite=retrain, progress=progress)
-        summary = evaluate(gen, data, "test", out / "eval" / variant, n_samples=s.eval_samples, progress=progress)
-        gens[label] = gen
-        tables[f"{label} — test split"] = format_table(summary)
-        scores[label] = (summary["mean"]["iou"]["mean"], trained["step"], trained.get("elapsed_s"))
+        gens[label] = dirs.gen
+        tables[f"{label} — test split"] = format_table(done.evaluation)
+        scores[label] = (done.evaluation["mean"]["iou"]["mean"], done.trained["step"], done.trained.get("elapsed_s"))
 
     from aonet.data import ShapeNetDataset
+    from aonet.report import write_report, write_shape_grids
 
     shapes = ShapeNetDataset(data, "test", n_points=1).models
     stage(f"rendering {len(shapes)} comparison grids")
     grids = write_shape_grids(out / "grids", data, shapes, gens)
-    intro = [
-        "A first look at aonet on a procedural data set (`aonet quickstart`): a small ONet with and without "
-        "self-attention in its encoder, each trained for a fixed number of steps (minutes on a CPU). The numbers say the pipeline works; "
-        "they are not the paper's (which trains full-size models for days on real ShapeNet).",
-        f"Data: {len(s.categories)} categories ({', '.join(s.categories)}), {s.shapes_per_category} shapes each, "
-        f"{s.n_views} views at {s.img_size} px, split 70/10/20. Built in {out / 'data'}.",
-        f"Models: {s.max_steps} training steps each (batch {cfg.train.batch_size}); "
-        + "; ".join(f"{k}: {v[1]} steps" + (f" in {v[2]:.0f} s" if v[2] is not None else "")
-                    + f", test mesh IoU {v[0]:.3f}" for k, v in scores.items()) + ".",
-    ]
-    md, page = write_report(out, title="aonet quickstart report", intro=intro, tables=tables, grids=grids,
-                            extra=[f"Total time: {time.monotonic() - t0:.0f} s."], warnings=warnings)
+    md, page = write_report(out, title="aonet quickstart report", intro=_intro(s, out, cfg.train.batch_size, scores),
+                            tables=tables, grids=grids, extra=[f"Total time: {time.monotonic() - t0:.0f} s."],
+                            warnings=warnings)
     stage(f"report: {page} (and {md})")
     for warning in warnings:  # repeated last, where a reader of the log looks
         log.warning(f"aonet quickstart: WARNING: {warning}")
     return page
 
 
-def _read_summary(run: Path) -> dict | None:
-    """The run's summary.json (final step, stop reason, seconds), or None before training has finished."""
-    path = run / "summary.json"
-    return json.loads(path.read_text()) if path.is_file() else None
+def _check_folder(out: Path, s: QuickstartSettings) -> None:
+    """Create `out` and record the settings in out/quickstart.json; refuse a folder whose record names other data
+    settings (a folder without a record, from an older aonet, is taken as it is)."""
+    from aonet.errors import AonetError
+    from aonet.fileio import atomic_write_json
+
+    record = out / "quickstart.json"
+    wanted = json.loads(json.dumps(asdict(s)))
+    if record.is_file():
+        try:
+            recorded = json.loads(record.read_text())
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise AonetError(f"{record}: corrupt ({exc}); delete it or choose another --out") from None
+        differ = [k for k in DATA_FIELDS if recorded.get(k) != wanted[k]]
+        if differ:
+            was = ", ".join(f"{k}={recorded.get(k)!r}" for k in differ)
+            raise AonetError(f"{out}: its data set was built with {was}; these settings ask "
+                             f"{', '.join(f'{k}={wanted[k]!r}' for k in differ)}: choose another --out (or delete "
+                             f"{out} to start over)")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(record, wanted)
+
+
+def _train_config(s: QuickstartSettings, variant: str, data: Path) -> Any:
+    """The quickstart model's training config for `variant` (the tiny preset at `MODEL_OVERRIDES` sizes)."""
+    from aonet.config import apply_overrides, get_config
+
+    cfg = apply_overrides(get_config(f"tiny+{variant}"), [*MODEL_OVERRIDES, *s.overrides])
+    cfg.data.root = str(data)
+    cfg.data.img_size = s.img_size
+    cfg.train.max_steps, cfg.train.max_time = s.max_steps, s.train_seconds
+    cfg.train.validate_every = cfg.train.checkpoint_every = s.validate_every
+    return cfg
+
+
+def _degraded_warning(label: str, steps: int, s: QuickstartSettings) -> str:
+    return (f"'{label}' trained only {steps} of its {s.max_steps} steps: the {s.train_seconds:g} s "
+            f"safety limit stopped it (a busy or slow machine), so its result is degraded and not the demo's. "
+            f"Run the same command again to finish its training, or raise --train-seconds.")
+
+
+def _intro(s: QuickstartSettings, out: Path, batch_size: int, scores: dict[str, tuple]) -> list[str]:
+    return [
+        "A first look at aonet on a procedural data set (`aonet quickstart`): a small ONet with and without "
+        "self-attention in its encoder, each trained for a fixed number of steps (minutes on a CPU). The numbers say the pipeline works; "
+        "they are not the paper's (which trains full-size models for days on real ShapeNet).",
+        f"Data: {len(s.categories)} categories ({', '.join(s.categories)}), {s.shapes_per_category} shapes each, "
+        f"{s.n_views} views at {s.img_size} px, split 70/10/20. Built in {out / 'data'}.",
+        f"Models: {s.max_steps} training steps each (batch {batch_size}); "
+        + "; ".join(f"{k}: {v[1]} steps" + (f" in {v[2]:.0f} s" if v[2] is not None else "")
+                    + f", test mesh IoU {v[0]:.3f}" for k, v in scores.items()) + ".",
+    ]
