@@ -42,17 +42,12 @@ def _path(value: Any, base: Path, where: str) -> Path:
     return p if p.is_absolute() else base / p
 
 
-def load_manifest(manifest: str | os.PathLike | dict[str, Any]) -> EnsembleManifest:
-    """Parse and check an ensemble manifest (a JSON file path, or the dict itself with paths relative to the
-    current directory).
+KEYS = ("categories", "router", "fallback", "threshold")
+"""The keys a manifest may hold."""
 
-    Raises:
-        FileNotFoundError: the manifest or a folder it names does not exist.
-        AonetError: malformed JSON, unknown keys, an unknown category, a bad threshold, several categories
-            without a router.
-    """
-    from aonet.data.categories import resolve_category
 
+def _read(manifest: str | os.PathLike | dict[str, Any]) -> tuple[dict[str, Any], Path, str]:
+    """(the manifest's JSON object, the folder its paths are relative to, its name for messages)."""
     if isinstance(manifest, dict):
         data, base, source = manifest, Path.cwd(), "<manifest>"
     else:
@@ -66,32 +61,57 @@ def load_manifest(manifest: str | os.PathLike | dict[str, Any]) -> EnsembleManif
         base, source = path.parent, str(path)
     if not isinstance(data, dict):
         raise AonetError(f"{source}: expected a JSON object")
-    unknown = set(data) - {"categories", "router", "fallback", "threshold"}
+    unknown = set(data) - set(KEYS)
     if unknown:
-        raise AonetError(f"{source}: unknown key(s) {', '.join(sorted(unknown))} "
-                         "(expected categories, router, fallback, threshold)")
-    cats = data.get("categories") or {}
-    if not isinstance(cats, dict):
-        raise AonetError(f"{source}: 'categories' must map category names or synsets to run folders")
-    categories = {resolve_category(k): _path(v, base, f"{source}: categories.{k}") for k, v in cats.items()}
-    router = _path(data["router"], base, f"{source}: router") if data.get("router") else None
-    fallback = _path(data["fallback"], base, f"{source}: fallback") if data.get("fallback") else None
+        raise AonetError(f"{source}: unknown key(s) {', '.join(sorted(unknown))} (expected {', '.join(KEYS)})")
+    return data, base, source
+
+
+def _threshold(data: dict[str, Any], source: str) -> float:
     try:
         threshold = float(data.get("threshold", 0.5))
     except (TypeError, ValueError):
         raise AonetError(f"{source}: threshold must be a number in [0, 1]") from None
     if not 0.0 <= threshold <= 1.0:
         raise AonetError(f"{source}: threshold must be in [0, 1], got {threshold}")
-    if not categories and fallback is None:
+    return threshold
+
+
+def _check_runs(spec: EnsembleManifest) -> None:
+    """Refuse a manifest with nothing to reconstruct with, several categories without a router, or a missing folder."""
+    source = spec.source
+    if not spec.categories and spec.fallback is None:
         raise AonetError(f"{source}: no category models and no fallback")
-    if len(categories) > 1 and router is None:
-        raise AonetError(f"{source}: {len(categories)} category models need a 'router'")
-    for where, p in [*((f"categories.{k}", v) for k, v in categories.items()), ("router", router),
-                     ("fallback", fallback)]:
+    if len(spec.categories) > 1 and spec.router is None:
+        raise AonetError(f"{source}: {len(spec.categories)} category models need a 'router'")
+    for where, p in [*((f"categories.{k}", v) for k, v in spec.categories.items()), ("router", spec.router),
+                     ("fallback", spec.fallback)]:
         if p is not None and not p.is_dir():
             raise FileNotFoundError(f"{source}: {where}: no such folder {p}")
-    return EnsembleManifest(categories=categories, router=router, fallback=fallback, threshold=threshold,
-                            source=source)
+
+
+def load_manifest(manifest: str | os.PathLike | dict[str, Any]) -> EnsembleManifest:
+    """Parse and check an ensemble manifest (a JSON file path, or the dict itself with paths relative to the
+    current directory).
+
+    Raises:
+        FileNotFoundError: the manifest or a folder it names does not exist.
+        AonetError: malformed JSON, unknown keys, an unknown category, a bad threshold, several categories
+            without a router.
+    """
+    from aonet.data.categories import resolve_category
+
+    data, base, source = _read(manifest)
+    cats = data.get("categories") or {}
+    if not isinstance(cats, dict):
+        raise AonetError(f"{source}: 'categories' must map category names or synsets to run folders")
+    categories = {resolve_category(k): _path(v, base, f"{source}: categories.{k}") for k, v in cats.items()}
+    router = _path(data["router"], base, f"{source}: router") if data.get("router") else None
+    fallback = _path(data["fallback"], base, f"{source}: fallback") if data.get("fallback") else None
+    spec = EnsembleManifest(categories=categories, router=router, fallback=fallback,
+                            threshold=_threshold(data, source), source=source)
+    _check_runs(spec)
+    return spec
 
 
 def write_manifest(path: str | os.PathLike, categories: dict[str, str | os.PathLike], *,

@@ -43,9 +43,14 @@ class ImageOptions:
     """How inputs are framed (see `aonet.images.prepare_image`)."""
 
     foreground_ratio: float | None = DEFAULT_FOREGROUND_RATIO
+    """The object's longest side over the image side after recentring; None or 0: keep the input's framing."""
     background: Literal["auto", "remove", "keep"] = "auto"
     first_frame: bool = False
     max_pixels: int = MAX_PIXELS
+
+    def __post_init__(self) -> None:
+        if self.foreground_ratio == 0:
+            self.foreground_ratio = None
 
 
 @dataclass

@@ -28,6 +28,9 @@ log = logging.getLogger(__name__)
 WEIGHTS_FILE = "router.safetensors"
 CONFIG_FILE = "router.json"
 FORMAT = "aonet-router-v1"
+MAX_THREADS = 8
+"""Cap on the torch CPU threads `train_router` uses while it runs (`aonet.threads.capped`; an explicit
+`--threads` / `aonet.threads.set_threads` count stays as set)."""
 
 
 @dataclass
@@ -233,8 +236,8 @@ def train_router(
         RouterReport on the test split (also stored in router.json under "metrics").
     """
     from torch.utils.data import DataLoader
-    from tqdm import tqdm
 
+    from aonet import threads
     from aonet.data import ShapeNetDataset
     from aonet.device import select_device
 
@@ -255,27 +258,45 @@ def train_router(
     if len(test_ds) == 0:
         raise AonetError(f"{data_root}: the test split of {', '.join(cats)} is empty")
     router.to(dev)
-    params = list(router.net.fc.parameters()) if freeze else list(router.parameters())
-    if freeze:
-        for p in router.parameters():
-            p.requires_grad_(False)
-        for p in params:
-            p.requires_grad_(True)
-    optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
-    generator = torch.Generator().manual_seed(seed)
-    loader = DataLoader(train_ds, batch_size=min(batch_size, len(train_ds)), shuffle=True, drop_last=True,
-                        num_workers=workers, generator=generator)
     t_start = time.perf_counter()
+    with threads.capped(MAX_THREADS):
+        loader = DataLoader(train_ds, batch_size=min(batch_size, len(train_ds)), shuffle=True, drop_last=True,
+                            num_workers=workers, generator=torch.Generator().manual_seed(seed))
+        step = _fit(router, loader, dev, freeze=freeze, steps=steps, lr=lr, weight_decay=weight_decay,
+                    progress=progress)
+        test_loader = DataLoader(test_ds, batch_size=batch_size, shuffle=False, num_workers=workers)
+        accuracy, per_cat, counts, confusion = evaluate_router(router, test_loader, dev)
+    report = RouterReport(
+        accuracy=accuracy, per_category=per_cat,
+        mean_category_accuracy=sum(per_cat.values()) / len(per_cat) if per_cat else 0.0,
+        counts=counts, confusion=confusion, steps=step, seconds=time.perf_counter() - t_start,
+    )
+    save_router(router.cpu(), out_dir, metrics={"test": asdict(report), "freeze": freeze, "seed": seed})
+    return report
+
+
+def _fit(router: Router, loader: Any, device: torch.device, *, freeze: bool, steps: int, lr: float,
+         weight_decay: float, progress: bool) -> int:
+    """Adam on cross-entropy for `steps` steps over `loader` (reshuffled each epoch); only the final linear layer
+    with `freeze` (BatchNorm statistics frozen too). Returns the steps taken."""
+    from tqdm import tqdm
+
+    params = list(router.net.fc.parameters()) if freeze else list(router.parameters())
+    for p in router.parameters():
+        p.requires_grad_(not freeze)
+    for p in params:
+        p.requires_grad_(True)
+    optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
     step, epoch = 0, 0
     bar = tqdm(total=steps, desc="router", disable=not progress, unit="step")
     while step < steps:
-        train_ds.set_epoch(epoch)
+        loader.dataset.set_epoch(epoch)
         for batch in loader:
             router.train()
             if freeze:
                 router.net.eval()  # frozen BatchNorm statistics too
-            logits = router(batch["image"].to(dev))
-            loss = nn.functional.cross_entropy(logits, batch["category_index"].to(dev))
+            logits = router(batch["image"].to(device))
+            loss = nn.functional.cross_entropy(logits, batch["category_index"].to(device))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -288,12 +309,4 @@ def train_router(
     bar.close()
     for p in router.parameters():
         p.requires_grad_(True)
-    test_loader = DataLoader(test_ds, batch_size=batch_size, shuffle=False, num_workers=workers)
-    accuracy, per_cat, counts, confusion = evaluate_router(router, test_loader, dev)
-    report = RouterReport(
-        accuracy=accuracy, per_category=per_cat,
-        mean_category_accuracy=sum(per_cat.values()) / len(per_cat) if per_cat else 0.0,
-        counts=counts, confusion=confusion, steps=step, seconds=time.perf_counter() - t_start,
-    )
-    save_router(router.cpu(), out_dir, metrics={"test": asdict(report), "freeze": freeze, "seed": seed})
-    return report
+    return step

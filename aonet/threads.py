@@ -28,11 +28,13 @@ concurrent requests.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 log = logging.getLogger("aonet")
@@ -301,14 +303,15 @@ def configure_process(threads: int | None = None) -> str:
     """Process start (the CLI, before anything imports torch): set the wait policy, and `threads` if given.
 
     Idempotent (`import aonet` already calls it when torch is not loaded). Returns the wait policy decided (see
-    `configure_environment`). An explicit `threads` (>= 1) is also exported as AONET_THREADS, so that child
-    processes (DDP ranks, subprocess workers) inherit it.
+    `configure_environment`). An explicit `threads` (>= 1) is then used (`set_threads`, which loads torch) and
+    also exported as AONET_THREADS, so that child processes (DDP ranks, subprocess workers) inherit it.
     """
     global _SPIN
     if _SPIN == "not configured":
         _SPIN = configure_environment()
     if threads is not None:
         os.environ["AONET_THREADS"] = str(max(1, int(threads)))
+        set_threads(threads)
     return _SPIN
 
 
@@ -327,6 +330,21 @@ def split_cores(processes: int) -> None:
     machine: LOCAL_WORLD_SIZE; the demo: concurrent requests)."""
     if processes > 1:
         policy().cap(max(1, cpu_count() // processes))
+
+
+@contextlib.contextmanager
+def capped(limit: int) -> Iterator[None]:
+    """Within the block, at most `limit` torch threads (adaptive counts are lowered; an explicit count stays);
+    the previous limit is restored after it (the count follows at the next `adapt()`)."""
+    current = policy()
+    current.adapt()  # the first look: an explicit or AONET_THREADS=off setting is seen before capping
+    previous = current.limit
+    current.cap(min(limit, previous))
+    try:
+        yield
+    finally:
+        with current._lock:
+            current.limit = previous
 
 
 def worker_init(worker_id: int) -> None:

@@ -16,11 +16,10 @@ from aonet.router import Router, RouterConfig, load_router, save_router, train_r
 
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
-    from aonet.data import build_synthetic
+    from aonet.data import BuildSettings, build_synthetic
 
     root = tmp_path_factory.mktemp("syn")
-    build_synthetic(root, ["chair", "airplane"], shapes_per_category=5, n_views=2, img_size=64, n_points=500,
-                    n_surface=500, supersample=1, progress=False)
+    build_synthetic(root, ["chair", "airplane"], settings=BuildSettings(n_views=2, img_size=64, n_points=500, n_surface=500, supersample=1), shapes_per_category=5, progress=False)
     return root
 
 
@@ -77,11 +76,36 @@ def test_head_on_trained_encoder(data_root, tmp_path):
 
 @pytest.mark.slow
 def test_router_learns_synthetic_categories(tmp_path):
-    from aonet.data import build_synthetic
+    from aonet.data import BuildSettings, build_synthetic
 
     root = tmp_path / "syn"  # 12 shapes per category: 2 unseen test shapes each (the module fixture has 1)
-    build_synthetic(root, ["chair", "airplane"], shapes_per_category=12, n_views=4, img_size=64, n_points=500,
-                    n_surface=500, supersample=1, progress=False)
+    build_synthetic(root, ["chair", "airplane"], settings=BuildSettings(n_views=4, img_size=64, n_points=500, n_surface=500, supersample=1), shapes_per_category=12, progress=False)
     report = train_router(root, tmp_path / "router", steps=300, batch_size=16, width=8, img_size=32,
                           progress=False, device="cpu")
     assert report.accuracy == 1.0, report.table()
+
+
+def test_thread_cap_lowers_an_adaptive_count_keeps_an_explicit_one_and_is_lifted_after(monkeypatch):
+    """`train_router` runs under `threads.capped(MAX_THREADS)` (the cap the CLI used to set for good)."""
+    import os
+
+    from aonet import threads
+
+    ncpu = threads.cpu_count()
+    if ncpu < 2:
+        pytest.skip("needs 2 CPUs")
+    monkeypatch.delenv("AONET_THREADS", raising=False)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(ncpu)  # OpenMP's default: the policy adapts it
+        monkeypatch.setattr(threads, "_POLICY", threads.ThreadPolicy(read_stat=lambda: None))
+        monkeypatch.setattr(threads, "_PID", os.getpid())
+        with threads.capped(1):
+            assert torch.get_num_threads() == 1 and threads.policy().limit == 1
+        assert threads.policy().limit == ncpu
+        threads.policy().fix(2, "--threads/AONET_THREADS")
+        with threads.capped(1):
+            assert torch.get_num_threads() == 2  # an explicit count stays
+    finally:
+        torch.set_num_threads(before)

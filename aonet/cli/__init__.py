@@ -48,8 +48,6 @@ def main(argv: list[str] | None = None) -> int:
     from aonet import threads  # thread and wait policy: before anything loads torch (libgomp reads it once)
 
     threads.configure_process(args.threads)
-    if args.threads:
-        threads.set_threads(args.threads)
 
     try:
         return int(args.func(args) or 0)

@@ -1,4 +1,5 @@
-"""argparse value types shared by every command: bounded numbers, ports and non-empty comma lists.
+"""What every command shares: argparse value types (bounded numbers, ports, comma lists) and option groups
+(`--device`, the extraction flags), so that an option means the same in every command that takes it.
 
 A bad value is refused while the command line is parsed, before anything is loaded or written, with argparse's
 one-line `aonet CMD: error: argument --OPTION: ...` and exit code 2 (`aonet.errors.EXIT_USAGE`).
@@ -9,6 +10,9 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 
 def _bounds(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
@@ -71,17 +75,41 @@ port = int_range(1, 65535, why="a TCP port")
 """A TCP port, 1..65535 (0 would let the system pick one the user cannot know in advance)."""
 
 
-def comma_list(text: str) -> str:
-    """An argparse type: a comma-separated list with at least one non-empty item (returned as given, stripped of
-    empty items: "chair,,lamp" -> "chair,lamp"). An empty list (",", "") is an error, not "all"."""
-    items = [item.strip() for item in text.split(",") if item.strip()]
-    if not items:
-        raise argparse.ArgumentTypeError(f"expected a comma-separated list of names, got {text!r} (leave the option "
-                                         "out for the default)")
-    return ",".join(items)
+def comma_list(item: Callable[[str], T] | None = None, *, count: int | None = None,
+               what: str = "names") -> Callable[[str], list[T]]:
+    """An argparse type: a comma-separated list, the one way every command reads one.
+
+    Args:
+        item: parses and checks each item (an argparse type such as `int_range(1)`); None: names, stripped, with
+            empty items dropped ("chair,,lamp" -> ["chair", "lamp"]).
+        count: the exact number of items (None: any number, at least one).
+        what: what the items are, for the error message.
+
+    An empty list ("," or "") is an error, not "all": leave the option out for the default.
+    """
+
+    def parse(text: str) -> list[T]:
+        parts = [part.strip() for part in text.split(",")]
+        if item is None:
+            parts = [part for part in parts if part]
+        if not parts or parts == [""]:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list of {what}, got {text!r} (leave the "
+                                             "option out for the default)")
+        if count is not None and len(parts) != count:
+            raise argparse.ArgumentTypeError(f"expected {count} comma-separated {what}, got {text!r}")
+        if item is None:
+            return parts  # type: ignore[return-value]
+        try:
+            return [item(part) for part in parts]
+        except argparse.ArgumentTypeError as exc:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}: {exc}") from None
+
+    parse.__name__ = "list"
+    return parse
 
 
-comma_list.__name__ = "list"
+name_list = comma_list()
+"""Comma-separated names (categories, synsets, variants): a list of at least one non-empty name."""
 
 
 MAX_CELLS = 1024
@@ -122,18 +150,55 @@ def foreground_ratio(text: str) -> float:
 foreground_ratio.__name__ = "ratio"
 
 
-def int_list(count: int, lo: int | None = None) -> Callable[[str], tuple[int, ...]]:
+def int_list(count: int, lo: int | None = None) -> Callable[[str], list[int]]:
     """An argparse type: exactly `count` comma-separated integers, each >= lo (e.g. "2,2,2,2")."""
+    return comma_list(int_range(lo), count=count, what="integers" + (f" each >= {lo}" if lo is not None else ""))
 
-    def parse(text: str) -> tuple[int, ...]:
-        try:
-            values = tuple(int(v) for v in text.split(","))
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {count} comma-separated integers, got {text!r}") from None
-        if len(values) != count or (lo is not None and min(values) < lo):
-            at_least = f", each >= {lo}" if lo is not None else ""
-            raise argparse.ArgumentTypeError(f"expected {count} comma-separated integers{at_least}, got {text!r}")
-        return values
 
-    parse.__name__ = "integers"
-    return parse
+# ------------------------------------------------------------------------------------------------ option groups
+
+DEVICE_HELP = "auto (cuda > mps > cpu), cpu, cuda, cuda:1, mps"
+
+
+def add_device(p: argparse.ArgumentParser, *, default: str | None = "auto", extra: str = "") -> None:
+    """`--device`: the torch device, chosen as `aonet.device.select_device` does (an unavailable one is an error)."""
+    p.add_argument("--device", default=default, help=DEVICE_HELP + (f" ({extra})" if extra else ""))
+
+
+def add_extract(p: argparse.ArgumentParser, *, bf16: bool | None) -> None:
+    """The mesh-extraction flags (`aonet.extract.ExtractOptions`), the same in every command that makes meshes.
+
+    Args:
+        bf16: this command's default for `--bf16 / --no-bf16`: False (fp32, so that scores do not depend on the
+            hardware: generate, experiment) or None (bf16 where it is fast: reconstruct, demo).
+    """
+    g = p.add_argument_group("mesh extraction (MISE: ONet's multiresolution isosurface extraction)")
+    g.add_argument("--resolution0", type=resolution0, default=32, help="MISE coarse cells per axis (ONet: 32)")
+    g.add_argument("--upsampling-steps", type=upsampling_steps, default=2,
+                   help="MISE subdivision levels (ONet: 2, so 32 -> 128 cells)")
+    g.add_argument("--dense", type=dense_cells, help="evaluate a dense grid of this many cells instead of MISE")
+    g.add_argument("--threshold", type=probability, default=None,
+                   help="occupancy probability of the surface (default: the run's train.threshold, 0.2)")
+    g.add_argument("--simplify", type=positive_int,
+                   help="decimate meshes to about this many faces (off for reported numbers)")
+    g.add_argument("--refine-steps", type=non_negative_int, default=0,
+                   help="ONet-style gradient refinement steps (default off)")
+    default = "fp32, so that scores do not depend on the hardware" if bf16 is False else \
+        "on where bf16 is fast: AMX CPUs, CUDA GPUs"
+    g.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=bf16,
+                   help=f"bfloat16 decoder matmuls, points near the surface re-checked in fp32; --no-bf16: plain fp32 "
+                        f"(default: {default})")
+    g.add_argument("--chunk", type=positive_int, help="points per decoder call (default: 4096 on CPU, 65536 on GPU)")
+    g.add_argument("--compile", action="store_true",
+                   help="torch.compile the decoder: faster after a slower first mesh (needs a C++ compiler; falls "
+                        "back to eager with a warning)")
+
+
+def extract_options(args: argparse.Namespace) -> Any:
+    """The `aonet.extract.ExtractOptions` of the flags `add_extract` declared (the lattice checked first)."""
+    from aonet.extract import ExtractOptions
+
+    check_lattice(args.resolution0, args.upsampling_steps)
+    return ExtractOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps, dense=args.dense,
+                          threshold=args.threshold, simplify=args.simplify, refine_steps=args.refine_steps,
+                          bf16=args.bf16, chunk=args.chunk, compile=args.compile)

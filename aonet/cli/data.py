@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from aonet.cli.args import comma_list, non_negative_int, positive_int
+from aonet.cli.args import comma_list, float_range, name_list, non_negative_int, positive_int
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -24,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src.add_argument("--synthetic", action="store_true", help="build the procedural 13-category set")
     p.add_argument("--out", required=True, metavar="ROOT", help="dataset root to write")
     p.add_argument(
-        "--categories", type=comma_list, default=None, help="synthetic: comma-separated names or synset ids (default: all 13)"
+        "--categories", type=name_list, default=None, help="synthetic: comma-separated names or synset ids (default: all 13)"
     )
     p.add_argument(
         "--shapes-per-category", type=positive_int, default=50, metavar="N", help="synthetic: shapes per category"
@@ -45,7 +45,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--seed", type=non_negative_int, default=0, help="seed of sampling, cameras, splits and synthetic shapes"
     )
-    p.add_argument("--split", default="0.7,0.1,0.2", help="train,val,test fractions (default 0.7,0.1,0.2)")
+    p.add_argument("--split", type=comma_list(float_range(0.0), count=3, what="fractions"), default=(0.7, 0.1, 0.2),
+                   help="train,val,test fractions (default 0.7,0.1,0.2)")
     p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
     p.add_argument("--shard", default="0/1", metavar="I/N", help="build only shard I of N (e.g. 0/4)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -53,30 +54,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_build_data(args: argparse.Namespace) -> int:
-    from aonet.data.build import build_dataset, build_synthetic, parse_shard
-    from aonet.errors import EXIT_OK, EXIT_PARTIAL, AonetError
+    from aonet.data.build import BuildSettings, build_dataset, build_synthetic, parse_shard
+    from aonet.errors import EXIT_OK, EXIT_PARTIAL
 
-    shard = parse_shard(args.shard)
-    try:
-        splits = tuple(float(x) for x in args.split.split(","))
-    except ValueError:
-        raise AonetError(f"--split must be three comma-separated fractions, got {args.split!r}") from None
-    common = dict(
-        n_views=args.views,
-        img_size=args.img_size,
-        n_points=args.points,
-        n_surface=args.surface_points,
-        workers=args.workers,
-        shard=shard,
-        seed=args.seed,
-        splits=splits,
-        supersample=args.supersample,
-        progress=not args.no_progress,
-    )
+    settings = BuildSettings(n_points=args.points, n_surface=args.surface_points, n_views=args.views,
+                             img_size=args.img_size, supersample=args.supersample, seed=args.seed, up=args.up)
+    common = dict(workers=args.workers, shard=parse_shard(args.shard), splits=tuple(args.split),
+                  progress=not args.no_progress)
     if args.synthetic:
-        categories = [c for c in args.categories.split(",") if c.strip()] if args.categories else None
-        summary = build_synthetic(args.out, categories, args.shapes_per_category, **common)
+        summary = build_synthetic(args.out, args.categories, args.shapes_per_category, settings, **common)
     else:
-        summary = build_dataset(args.meshes, args.out, category=args.category, up=args.up, **common)
+        summary = build_dataset(args.meshes, args.out, settings, category=args.category, **common)
     print(summary.report())
     return EXIT_PARTIAL if summary.failed else EXIT_OK  # the summary above names every failed shape

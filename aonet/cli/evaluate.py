@@ -4,16 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from aonet.cli.args import (
-    check_lattice,
-    comma_list,
-    dense_cells,
-    non_negative_int,
-    positive_int,
-    probability,
-    resolution0,
-    upsampling_steps,
-)
+from aonet.cli.args import add_device, add_extract, extract_options, name_list, non_negative_int, positive_int
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -22,21 +13,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="dataset root in ONet's layout")
     p.add_argument("--split", default="test", help="split list to reconstruct (default: test)")
     p.add_argument("--out", required=True, help="output folder GEN")
-    p.add_argument("--categories", type=comma_list, help="comma-separated names or synsets (default: all in the dataset)")
-    p.add_argument("--device", default="auto", help="auto (cuda > mps > cpu) or a torch device")
-    p.add_argument("--resolution0", type=resolution0, default=32, help="MISE coarse resolution (ONet: 32)")
-    p.add_argument("--upsampling-steps", type=upsampling_steps, default=2, help="MISE subdivision levels (ONet: 2)")
-    p.add_argument("--dense", type=dense_cells, help="evaluate a dense grid of this many cells instead of MISE")
-    p.add_argument("--threshold", type=probability, help="occupancy probability of the surface (default: the run's, 0.2)")
-    p.add_argument("--simplify", type=positive_int, help="decimate meshes to about this many faces (off for reported numbers)")
-    p.add_argument("--refine-steps", type=non_negative_int, default=0, help="ONet-style gradient refinement steps (default off)")
-    p.add_argument("--bf16", action="store_true",
-                   help="bfloat16 decoder matmuls with near-surface points re-checked in fp32: ~2x faster on AMX CPUs "
-                        "and GPUs, meshes within IoU 0.997 of fp32 (default fp32, so that scores do not depend on "
-                        "the hardware)")
-    p.add_argument("--chunk", type=positive_int, help="points per decoder call (default: 4096 on CPU, 65536 on GPU)")
-    p.add_argument("--compile", action="store_true",
-                   help="torch.compile the decoder (faster after a ~10 s first mesh; needs a C++ compiler)")
+    p.add_argument("--categories", type=name_list, help="comma-separated names or synsets (default: all in the dataset)")
+    add_device(p)
+    add_extract(p, bf16=False)
     p.add_argument("--limit", type=positive_int, help="only the first N shapes of each category")
     p.add_argument("--overwrite", action="store_true", help="regenerate meshes that already exist")
     p.add_argument("--no-inputs", action="store_true", help="do not write the input images")
@@ -58,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="dataset root in ONet's layout")
     p.add_argument("--split", default="test", help="split list to score (default: test)")
     p.add_argument("--out", required=True, help="output folder EVAL")
-    p.add_argument("--categories", type=comma_list, help="comma-separated names or synsets (default: all in the dataset)")
+    p.add_argument("--categories", type=name_list, help="comma-separated names or synsets (default: all in the dataset)")
     p.add_argument("--n-samples", type=int, default=100_000, help="points sampled per predicted mesh (ONet: 100k)")
     p.add_argument("--fscore-threshold", type=float, default=0.01,
                    help="F-score distance (default 0.01 = 1%% of the unit cube side)")
@@ -75,15 +54,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_generate(args: argparse.Namespace) -> int:
-    from aonet.extract import ExtractOptions
     from aonet.generate import generate
 
-    check_lattice(args.resolution0, args.upsampling_steps)
-    options = ExtractOptions(
-        resolution0=args.resolution0, upsampling_steps=args.upsampling_steps, threshold=args.threshold,
-        dense=args.dense, simplify=args.simplify, refine_steps=args.refine_steps, bf16=args.bf16, chunk=args.chunk,
-        compile=args.compile,
-    )  # fmt: skip
+    options = extract_options(args)
     summary = generate(
         args.run, args.data, args.split, args.out, categories=args.categories, options=options, device=args.device,
         limit=args.limit, overwrite=args.overwrite, save_inputs=not args.no_inputs, progress=not args.no_progress,

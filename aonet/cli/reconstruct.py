@@ -6,18 +6,16 @@ import argparse
 import sys
 
 from aonet.cli.args import (
-    check_lattice,
-    comma_list,
-    dense_cells,
+    add_device,
+    add_extract,
+    extract_options,
     foreground_ratio,
     int_list,
+    name_list,
     non_negative_int,
     port,
     positive_float,
     positive_int,
-    probability,
-    resolution0,
-    upsampling_steps,
 )
 
 
@@ -29,14 +27,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--category", help="with --ensemble: use this category's model (name or synset), bypassing the "
                    "router")
     p.add_argument("--format", default="obj", choices=("obj", "ply", "off", "glb", "stl"), help="mesh file format")
-    _add_extract_args(p)
+    add_extract(p, bf16=None)
+    _add_image_args(p)
     p.add_argument("--save-input", action="store_true", help="also write the framed input image as <name>_input.png")
     p.set_defaults(func=run_reconstruct)
 
     p = subparsers.add_parser("train-router", help="train the ensemble's category router (image classifier)")
     p.add_argument("--data", required=True, help="dataset root in ONet's layout")
     p.add_argument("--out", required=True, help="router folder to write")
-    p.add_argument("--categories", type=comma_list, help="comma-separated names or synsets (default: all in the dataset)")
+    p.add_argument("--categories", type=name_list, help="comma-separated names or synsets (default: all in the dataset)")
     p.add_argument("--init-run", help="start from this reconstruction run's encoder (trains a linear head on it)")
     p.add_argument("--finetune", action="store_true", help="with --init-run: train the whole network, not just the head")
     p.add_argument("--width", type=positive_int, default=16, help="from scratch: ResNet layer1 channels (64 = ResNet-18)")
@@ -46,7 +45,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=positive_int, default=500)
     p.add_argument("--batch-size", type=positive_int, default=32)
     p.add_argument("--lr", type=positive_float, default=1e-3)
-    p.add_argument("--device", default="auto", help="auto (cuda > mps > cpu) or a torch device")
+    add_device(p)
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader worker processes")
     p.set_defaults(func=run_train_router)
@@ -63,7 +62,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--keep-results", type=positive_int, default=32,
                    help="results kept downloadable (~1.3 MB each); older ones are deleted, all at shutdown")
     p.add_argument("--share", action="store_true", help="ask Gradio for a public share link (needs internet)")
-    _add_extract_args(p)
+    add_extract(p, bf16=None)
+    _add_image_args(p)
     p.set_defaults(func=run_demo)
 
 
@@ -71,44 +71,26 @@ def _add_model_args(p: argparse.ArgumentParser, required: bool) -> None:
     g = p.add_mutually_exclusive_group(required=required)
     g.add_argument("--run", help="trained run folder (model.safetensors + config.json)")
     g.add_argument("--ensemble", help="ensemble manifest JSON (per-category runs + router)")
-    p.add_argument("--device", default="auto", help="auto (cuda > mps > cpu) or a torch device")
+    add_device(p)
 
 
-def _add_extract_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--resolution0", type=resolution0, default=32, help="MISE coarse resolution")
-    p.add_argument("--upsampling-steps", type=upsampling_steps, default=2, help="MISE subdivision levels")
-    p.add_argument("--dense", type=dense_cells, help="evaluate a dense grid of this many cells instead of MISE (e.g. 256)")
-    p.add_argument("--threshold", type=probability, default=None,
-                   help="occupancy probability of the surface (default: the run's train.threshold, 0.2)")
-    p.add_argument("--simplify", type=positive_int, help="decimate meshes to about this many faces")
-    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=None,
-                   help="bfloat16 decoder matmuls, near-surface points re-checked in fp32 (default: on where bf16 is "
-                        "fast: AMX CPUs, CUDA GPUs; --no-bf16: plain fp32)")
-    p.add_argument("--compile", action="store_true",
-                   help="torch.compile the decoder: ~1.3x faster bf16 decoding after a 5-10 s first image (needs a C++ "
-                        "compiler; falls back to eager with a warning)")
-    p.add_argument("--foreground-ratio", type=foreground_ratio, default=None,
+def _add_image_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("input framing (aonet.images.prepare_image)")
+    g.add_argument("--foreground-ratio", type=foreground_ratio, default=None,
                    help="object's longest side over the image side after recentring (default 0.8; 0 = keep framing)")
-    p.add_argument("--background", default="auto", choices=("auto", "remove", "keep"),
+    g.add_argument("--background", default="auto", choices=("auto", "remove", "keep"),
                    help="auto: alpha / plain-background detection; remove: rembg (optional, local model); "
                         "keep: no recentring")
-    p.add_argument("--first-frame", action="store_true", help="accept animated images by using their first frame")
+    g.add_argument("--first-frame", action="store_true", help="accept animated images by using their first frame")
 
 
 def _options(args: argparse.Namespace) -> dict:
-    from aonet.extract import ExtractOptions
-    from aonet.images import DEFAULT_FOREGROUND_RATIO
     from aonet.reconstruct import ImageOptions
 
-    check_lattice(args.resolution0, args.upsampling_steps)
-    ratio = args.foreground_ratio
-    ratio = DEFAULT_FOREGROUND_RATIO if ratio is None else (None if ratio == 0 else ratio)
-    return {
-        "extract": ExtractOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps,
-                                  dense=args.dense, threshold=args.threshold, simplify=args.simplify, bf16=args.bf16,
-                                  compile=args.compile),
-        "image": ImageOptions(foreground_ratio=ratio, background=args.background, first_frame=args.first_frame),
-    }
+    image = {"background": args.background, "first_frame": args.first_frame}
+    if args.foreground_ratio is not None:  # else ImageOptions' default
+        image["foreground_ratio"] = args.foreground_ratio
+    return {"extract": extract_options(args), "image": ImageOptions(**image)}
 
 
 def load_reconstructor(args: argparse.Namespace):
@@ -126,8 +108,6 @@ def run_reconstruct(args: argparse.Namespace) -> int:
     from aonet.errors import EXIT_OK, EXIT_PARTIAL, AonetError
     from aonet.reconstruct import FileResult, expand_inputs, reconstruct_files
 
-    if args.threshold is not None and not 0.0 < args.threshold < 1.0:
-        raise AonetError(f"--threshold must be in (0, 1), got {args.threshold}")
     if args.category is not None and args.run:
         raise AonetError(f"--category {args.category!r} picks a model of an --ensemble; --run {args.run} is one "
                          "model that reconstructs every image: drop --category")
@@ -165,17 +145,12 @@ def run_reconstruct(args: argparse.Namespace) -> int:
 
 
 def run_train_router(args: argparse.Namespace) -> int:
-
-    import torch
-
     from aonet.router import train_router
 
-    torch.set_num_threads(max(1, min(torch.get_num_threads(), 8)))
-    blocks = args.blocks
-    cats = [c.strip() for c in args.categories.split(",")] if args.categories else None
     report = train_router(
-        args.data, args.out, categories=cats, init_run=args.init_run, freeze=not args.finetune if args.init_run else False,
-        width=args.width, blocks=blocks, img_size=args.img_size, steps=args.steps, batch_size=args.batch_size,
+        args.data, args.out, categories=args.categories, init_run=args.init_run,
+        freeze=False if args.finetune else None, width=args.width, blocks=tuple(args.blocks),
+        img_size=args.img_size, steps=args.steps, batch_size=args.batch_size,
         lr=args.lr, device=args.device, seed=args.seed, workers=args.workers,
     )
     print(f"router trained ({report.steps} steps, {report.seconds:.1f} s) -> {args.out}")
@@ -185,7 +160,6 @@ def run_train_router(args: argparse.Namespace) -> int:
 
 
 def run_demo(args: argparse.Namespace) -> int:
-
     from aonet.demo import build_demo, launch
     from aonet.reconstruct import Reconstructor
 

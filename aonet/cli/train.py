@@ -1,20 +1,10 @@
-"""`aonet train` (one model; DDP under `torchrun`) `aonet experiment` (the paper's grid) and
-`aonet quickstart` (data -> two models -> report, on a CPU)."""
+"""`aonet train`: one model; DDP under `torchrun` (`aonet experiment` and `aonet quickstart`: cli/experiment.py)."""
 
 from __future__ import annotations
 
 import argparse
 
-from aonet.cli.args import (
-    check_lattice,
-    comma_list,
-    float_range,
-    non_negative_int,
-    positive_float,
-    positive_int,
-    resolution0,
-    upsampling_steps,
-)
+from aonet.cli.args import add_device, non_negative_int, positive_float
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -42,13 +32,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-time", type=positive_float, help="stop after this many seconds of this invocation")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides, e.g. train.lr=1e-3 train.amp=bf16 data.workers=2")
-    p.add_argument("--device", help="auto (cuda > mps > cpu), cpu, cuda, cuda:1, mps (sets train.device)")
+    add_device(p, default=None, extra="sets train.device; default: the config's")
     p.add_argument("--channels-last", action="store_true", help="channels-last encoder (faster with bf16 on CPU)")
     p.add_argument("--no-sync-bn", action="store_true", help="under DDP, keep per-process BatchNorm statistics")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_train)
-    register_experiment(subparsers)
-    register_quickstart(subparsers)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -70,76 +58,4 @@ def run_train(args: argparse.Namespace) -> int:
         progress=not args.no_progress, sync_bn=not args.no_sync_bn, channels_last=args.channels_last,
     )
     print(f"run directory: {run_dir}")
-    return 0
-
-
-def register_experiment(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "experiment",
-        help="the paper's per-category x variant grid: train, generate, evaluate; tables and ensemble manifest",
-    )
-    p.add_argument("--data", required=True, help="dataset root (train/val/test lists)")
-    p.add_argument("--out", required=True, help="experiment folder (resumable)")
-    p.add_argument("--categories", type=comma_list, help="comma-separated names or synsets (default: all in the dataset)")
-    p.add_argument("--variants", type=comma_list, default="none,attn12,attn34", help="variants the ensemble chooses from")
-    p.add_argument("--extra-variants", default="", help="per-category ablations, e.g. attn1234,adain")
-    p.add_argument("--all-class", action="store_true", help="also one all-class model per variant")
-    p.add_argument("--preset", default="onet", help="training preset: onet, paper, tiny, ...")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for every run")
-    p.add_argument("--max-steps", type=positive_int, help="train.max_steps of every run")
-    p.add_argument("--limit", type=positive_int, help="test shapes per category")
-    p.add_argument("--resolution0", type=resolution0, default=32, help="mesh extraction base resolution")
-    p.add_argument("--upsampling-steps", type=upsampling_steps, default=2, help="MISE upsampling steps")
-    p.add_argument("--router", help="trained router run to put in the ensemble manifest")
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=run_experiment_cmd)
-
-
-def run_experiment_cmd(args: argparse.Namespace) -> int:
-    from aonet.experiment import run_experiment
-    from aonet.extract import ExtractOptions
-
-    check_lattice(args.resolution0, args.upsampling_steps)
-    split = lambda s: [x.strip() for x in (s or "").split(",") if x.strip()]  # noqa: E731
-    result = run_experiment(
-        args.data, args.out, categories=split(args.categories) or None, variants=split(args.variants),
-        extra_variants=split(args.extra_variants), all_class=args.all_class, preset=args.preset,
-        overrides=args.set, max_steps=args.max_steps, limit=args.limit, router=args.router,
-        generate_options=ExtractOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps,
-                                        bf16=False),  # scores in fp32: independent of the hardware
-        progress=not args.no_progress,
-    )
-    print(f"selected variants: {result['selected']}")
-    print(f"tables: {', '.join(t['md'] for t in result['tables'].values())}")
-    print(f"ensemble manifest: {result['ensemble']}")
-    return 0
-
-
-def register_quickstart(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "quickstart", help="build a small synthetic set, train two small models, reconstruct, evaluate, report"
-    )
-    p.add_argument("--out", default="quickstart", help="output folder (default: ./quickstart)")
-    p.add_argument("--fast", action="store_true", help="a seconds-long smoke run (meaningless numbers)")
-    p.add_argument("--steps", type=positive_int,
-                   help="training steps per model (default: QuickstartSettings.max_steps)")
-    p.add_argument("--train-seconds", type=float_range(0.0),
-                   help="safety time limit per model in seconds, 0 = none (default 1800); a model it stops trains "
-                        "fewer steps and the log and report say its result is degraded")
-    p.add_argument("--no-progress", action="store_true")
-    p.set_defaults(func=run_quickstart_cmd)
-
-
-def run_quickstart_cmd(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from aonet.quickstart import FAST, QuickstartSettings, run_quickstart
-
-    settings = FAST if args.fast else QuickstartSettings()
-    if args.steps is not None:
-        settings = dataclasses.replace(settings, max_steps=args.steps)
-    if args.train_seconds is not None:
-        settings = dataclasses.replace(settings, train_seconds=args.train_seconds)
-    page = run_quickstart(args.out, settings, progress=not args.no_progress)
-    print(f"report: {page}")
     return 0
