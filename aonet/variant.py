@@ -49,7 +49,7 @@ class VariantResult:
     @property
     def complete(self) -> bool:
         """Training reached its max_steps (False: a time limit stopped it short; the result is degraded)."""
-        return self.trained["step"] >= self.trained["max_steps"]
+        return self.trained["step"] >= self.trained.get("max_steps", 0)
 
 
 def read_training_summary(run_dir: str | Path) -> dict[str, Any] | None:

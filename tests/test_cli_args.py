@@ -10,8 +10,9 @@ import pytest
 from aonet.cli import build_parser
 from aonet.cli.args import comma_list, float_range, int_list, int_range, name_list
 
-EXTRACT_FLAGS = ("--resolution0", "--upsampling-steps", "--dense", "--threshold", "--simplify", "--refine-steps",
-                 "--bf16", "--chunk", "--compile")
+EXTRACT_FLAGS = ("--resolution0", "--upsampling-steps", "--dense", "--threshold", "--simplify", "--bf16", "--chunk",
+                 "--compile")
+"""Every command that makes meshes; --refine-steps too where the code can be refined (generate, experiment)."""
 MESH_COMMANDS = {  # command -> its required arguments, and its default for --bf16
     "generate": (["--run", "r", "--data", "d", "--out", "o"], False),
     "experiment": (["--data", "d", "--out", "o"], False),
@@ -43,6 +44,7 @@ def test_every_mesh_command_has_the_same_extraction_flags_and_bf16_meaning(comma
     sub = _subparser(command)
     options = {s for a in sub._actions for s in a.option_strings}
     assert set(EXTRACT_FLAGS) | {"--no-bf16"} <= options, command
+    assert ("--refine-steps" in options) is (command in ("generate", "experiment"))
     assert parser.parse_args([command, *required]).bf16 is bf16_default
     assert parser.parse_args([command, *required, "--bf16"]).bf16 is True
     assert parser.parse_args([command, *required, "--no-bf16"]).bf16 is False
@@ -72,3 +74,15 @@ def test_parsed_lists_reach_the_commands_as_lists():
     assert args.split == [0.8, 0.1, 0.1]
     args = parser.parse_args(["train-router", "--data", "d", "--out", "o", "--blocks", "2,2,2,2", "--categories", "a"])
     assert (args.blocks, args.categories) == ([2, 2, 2, 2], ["a"])
+
+
+def test_foreground_ratio_zero_keeps_the_framing_and_unset_is_the_library_default():
+    from aonet.cli.reconstruct import _options
+    from aonet.images import DEFAULT_FOREGROUND_RATIO
+    from aonet.reconstruct import ImageOptions
+
+    base = ["reconstruct", "img.png", "-o", "o", "--run", "r"]
+    ratio = {text: _options(build_parser().parse_args(base + extra))["image"].foreground_ratio
+             for text, extra in (("unset", []), ("0", ["--foreground-ratio", "0"]), ("0.6", ["--foreground-ratio", "0.6"]))}
+    assert ratio == {"unset": DEFAULT_FOREGROUND_RATIO, "0": None, "0.6": 0.6}
+    assert ImageOptions(foreground_ratio=0).foreground_ratio is None  # the rule lives in the library

@@ -165,12 +165,14 @@ def add_device(p: argparse.ArgumentParser, *, default: str | None = "auto", extr
     p.add_argument("--device", default=default, help=DEVICE_HELP + (f" ({extra})" if extra else ""))
 
 
-def add_extract(p: argparse.ArgumentParser, *, bf16: bool | None) -> None:
+def add_extract(p: argparse.ArgumentParser, *, bf16: bool | None, refine: bool = True) -> None:
     """The mesh-extraction flags (`aonet.extract.ExtractOptions`), the same in every command that makes meshes.
 
     Args:
         bf16: this command's default for `--bf16 / --no-bf16`: False (fp32, so that scores do not depend on the
             hardware: generate, experiment) or None (bf16 where it is fast: reconstruct, demo).
+        refine: offer `--refine-steps` (not where codes come from `Reconstructor.encode`, which runs in inference
+            mode: gradient refinement needs autograd).
     """
     g = p.add_argument_group("mesh extraction (MISE: ONet's multiresolution isosurface extraction)")
     g.add_argument("--resolution0", type=resolution0, default=32, help="MISE coarse cells per axis (ONet: 32)")
@@ -181,8 +183,9 @@ def add_extract(p: argparse.ArgumentParser, *, bf16: bool | None) -> None:
                    help="occupancy probability of the surface (default: the run's train.threshold, 0.2)")
     g.add_argument("--simplify", type=positive_int,
                    help="decimate meshes to about this many faces (off for reported numbers)")
-    g.add_argument("--refine-steps", type=non_negative_int, default=0,
-                   help="ONet-style gradient refinement steps (default off)")
+    if refine:
+        g.add_argument("--refine-steps", type=non_negative_int, default=0,
+                       help="ONet-style gradient refinement steps (default off)")
     default = "fp32, so that scores do not depend on the hardware" if bf16 is False else \
         "on where bf16 is fast: AMX CPUs, CUDA GPUs"
     g.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=bf16,
@@ -200,5 +203,5 @@ def extract_options(args: argparse.Namespace) -> Any:
 
     check_lattice(args.resolution0, args.upsampling_steps)
     return ExtractOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps, dense=args.dense,
-                          threshold=args.threshold, simplify=args.simplify, refine_steps=args.refine_steps,
+                          threshold=args.threshold, simplify=args.simplify, refine_steps=getattr(args, "refine_steps", 0),
                           bf16=args.bf16, chunk=args.chunk, compile=args.compile)

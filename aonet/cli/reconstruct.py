@@ -27,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--category", help="with --ensemble: use this category's model (name or synset), bypassing the "
                    "router")
     p.add_argument("--format", default="obj", choices=("obj", "ply", "off", "glb", "stl"), help="mesh file format")
-    add_extract(p, bf16=None)
+    add_extract(p, bf16=None, refine=False)
     _add_image_args(p)
     p.add_argument("--save-input", action="store_true", help="also write the framed input image as <name>_input.png")
     p.set_defaults(func=run_reconstruct)
@@ -62,7 +62,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--keep-results", type=positive_int, default=32,
                    help="results kept downloadable (~1.3 MB each); older ones are deleted, all at shutdown")
     p.add_argument("--share", action="store_true", help="ask Gradio for a public share link (needs internet)")
-    add_extract(p, bf16=None)
+    add_extract(p, bf16=None, refine=False)
     _add_image_args(p)
     p.set_defaults(func=run_demo)
 
