@@ -17,7 +17,10 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from aonet.config import Config
 
 log = logging.getLogger("aonet.quickstart")
 
@@ -152,7 +155,7 @@ def _check_folder(out: Path, s: QuickstartSettings) -> None:
     atomic_write_json(record, wanted)
 
 
-def _train_config(s: QuickstartSettings, variant: str, data: Path) -> Any:
+def _train_config(s: QuickstartSettings, variant: str, data: Path) -> Config:
     """The quickstart model's training config for `variant` (the tiny preset at `MODEL_OVERRIDES` sizes)."""
     from aonet.config import apply_overrides, get_config
 
