@@ -1,0 +1,148 @@
+"""Paired comparison of two predictions over the same test shapes: per-shape differences, their mean, a
+stratified bootstrap interval and a sign-flip permutation p-value.
+
+Two variants scored on the same shapes share each shape's difficulty, which dominates the spread of per-shape
+scores; overlapping marginal intervals say little about their difference. The difference d_i = a_i - b_i of
+each shape removes that shared part: var(mean d) = (var a + var b - 2 cov(a, b)) / n. The statistic is the
+mean over categories of the category means of d (ONet's "mean" row, as `aonet.evaluate.summarize`), the
+bootstrap resamples shapes within each category (stratified) and the permutation test flips the sign of each
+d_i (exchangeable under "no difference"). Both are conditional on the two trained models: they measure
+test-set sampling error, not the spread between training runs with other seeds. Pairs with a NaN on either
+side (IoU of a shape empty in both prediction and GT, undefined) are dropped.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from aonet.errors import AonetError
+
+__all__ = ["PairedDifference", "paired_difference", "paired_rows"]
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """Mean difference a - b with its interval (the units of the metric compared).
+
+    Attributes:
+        mean: mean over strata of the stratum means of d = a - b.
+        ci: (low, high) percentile bootstrap interval of `mean` at `confidence`.
+        p_value: two-sided sign-flip permutation p-value of `mean` != 0, in (0, 1].
+        n: pairs used (NaN pairs dropped). n_strata: strata with at least one pair.
+        sd: standard deviation of d over all pairs (ddof 1).
+        correlation: Pearson correlation of a and b over the pairs (the share of shape variance a pairing removes).
+        confidence: interval coverage. n_resamples: bootstrap and permutation draws.
+    """
+
+    mean: float
+    ci: tuple[float, float]
+    p_value: float
+    n: int
+    n_strata: int
+    sd: float
+    correlation: float
+    confidence: float
+    n_resamples: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "ci": list(self.ci)}
+
+
+def _strata_of(a: np.ndarray, b: np.ndarray, strata: Sequence[Any] | None) -> list[np.ndarray]:
+    """Differences a - b per stratum (sorted stratum order), NaN pairs dropped, empty strata left out."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise AonetError(f"paired_difference: a and b must be 1-D of equal length, got {a.shape} and {b.shape}")
+    labels = np.zeros(len(a), dtype=np.int64) if strata is None else np.asarray(strata)
+    if len(labels) != len(a):
+        raise AonetError(f"paired_difference: {len(labels)} strata labels for {len(a)} pairs")
+    keep = ~(np.isnan(a) | np.isnan(b))
+    groups = [(a - b)[keep & (labels == s)] for s in sorted(set(labels[keep].tolist()))]
+    return [g for g in groups if len(g)]
+
+
+def paired_difference(
+    a: Sequence[float] | np.ndarray,
+    b: Sequence[float] | np.ndarray,
+    strata: Sequence[Any] | None = None,
+    *,
+    n_resamples: int = 10_000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> PairedDifference:
+    """Paired mean difference of `a` - `b` (one value per shape, same order), stratified by `strata`.
+
+    Args:
+        a, b: (n,) per-shape scores of two predictions of the same shapes (NaN = undefined, dropped pairwise).
+        strata: (n,) labels (e.g. categories); None = one stratum (the instance mean).
+        n_resamples: bootstrap resamples and sign-flip draws (memory: n_resamples x largest stratum x 8 bytes).
+        confidence: interval coverage in (0, 1).
+        seed: seed of both (independent) random streams; the result is deterministic.
+
+    Returns:
+        PairedDifference.
+
+    Raises:
+        AonetError: mismatched lengths, no pair without NaN, confidence outside (0, 1), n_resamples < 1.
+    """
+    if not 0 < confidence < 1 or n_resamples < 1:
+        raise AonetError(f"paired_difference: need 0 < confidence < 1 and n_resamples >= 1, got {confidence}, "
+                         f"{n_resamples}")
+    groups = _strata_of(np.asarray(a), np.asarray(b), strata)
+    if not groups:
+        raise AonetError("paired_difference: no pair of finite scores to compare")
+    boot_rng, flip_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
+    statistic = float(np.mean([g.mean() for g in groups]))
+    boot = np.zeros(n_resamples)
+    flips = np.zeros(n_resamples)
+    for g in groups:  # each stratum's resampled means, averaged over strata
+        boot += g[boot_rng.integers(len(g), size=(n_resamples, len(g)))].mean(axis=1) / len(groups)
+    for g in groups:
+        signs = 2.0 * flip_rng.integers(0, 2, size=(n_resamples, len(g))) - 1.0
+        flips += (signs * g).mean(axis=1) / len(groups)
+    tail = 50.0 * (1.0 - confidence)
+    low, high = np.percentile(boot, [tail, 100.0 - tail])
+    extreme = np.count_nonzero(np.abs(flips) >= abs(statistic) - 1e-12)
+    finite = ~(np.isnan(np.asarray(a, dtype=np.float64)) | np.isnan(np.asarray(b, dtype=np.float64)))
+    av, bv = np.asarray(a, dtype=np.float64)[finite], np.asarray(b, dtype=np.float64)[finite]
+    d = np.concatenate(groups)
+    both_vary = len(av) > 1 and av.std() > 0 and bv.std() > 0
+    return PairedDifference(
+        mean=statistic, ci=(float(low), float(high)), p_value=(1 + extreme) / (1 + n_resamples), n=len(d),
+        n_strata=len(groups), sd=float(d.std(ddof=1)) if len(d) > 1 else float("nan"),
+        correlation=float(np.corrcoef(av, bv)[0, 1]) if both_vary else float("nan"),
+        confidence=confidence, n_resamples=n_resamples,
+    )  # fmt: skip
+
+
+def paired_rows(
+    rows_a: Sequence[dict[str, Any]], rows_b: Sequence[dict[str, Any]], metric: str
+) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Match two evaluations' per-shape rows (`aonet.evaluate` per_shape.csv) by (synset, model).
+
+    Returns:
+        a (n,), b (n,) float64 values of `metric` and the synset of each pair, in the order of `rows_a`.
+
+    Raises:
+        AonetError: the two row sets cover different shapes (a paired comparison needs the same ones), or a row
+            lacks `metric`.
+    """
+    def index(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str], dict[str, Any]]:
+        return {(str(r["synset"]), str(r["model"])): r for r in rows}
+
+    first, second = index(rows_a), index(rows_b)
+    if set(first) != set(second):
+        only = sorted(set(first) ^ set(second))
+        raise AonetError(f"paired comparison: the evaluations cover different shapes ({len(only)} in one only, "
+                         f"e.g. {'/'.join(only[0])}); score both on the same split, categories and limit")
+    keys = list(first)
+    try:
+        a = np.array([float(first[k][metric]) for k in keys])
+        b = np.array([float(second[k][metric]) for k in keys])
+    except KeyError:
+        raise AonetError(f"paired comparison: rows have no {metric!r} column") from None
+    return a, b, [k[0] for k in keys]
