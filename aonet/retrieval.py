@@ -381,7 +381,7 @@ def oracle_nn(
     train_categories: Sequence[str] | str | None = None,
     limit: int | None = None,
     include: dict[Shape, Shape] | None = None,
-    shortlist: int = 16,
+    shortlist: int = 8,
     grid: int = 32,
     resolution: int = 32,
     cache: int = 256,
