@@ -32,7 +32,8 @@ it took): build ~3 min; per trained variant 30 min of training + ~6 min to recon
 retrieval ~4 min (embedding 1,300 x 8 training images, scoring); oracle ~13 min (grid labels of 1,820 shapes,
 the exact inside test of 9 candidates per test shape, scoring). Default run (3 trained variants): about 2 h 10 min;
 a fourth trained variant (xattn) adds ~36 min: about 2 h 45 min, under 3 h. `--quick` (30 / 4 / 10 shapes per
-category, none and attn34 with 4 min of training each, retrieval, oracle): about 16 min.
+category, none and attn34 with 4 min of training each, retrieval, oracle): about 16 min on idle cores. It checks
+the pipeline end to end; its models see a few hundred steps at most, so its numbers are not a result.
 
 Usage:
     python benchmarks/quality_cpu.py --out /tmp/aonet_quality [--quick] [--variants retrieval,oracle,none,...]
