@@ -171,32 +171,59 @@ def _chair(p: _Parts) -> None:
         p.box([w, th, d], [0, h - th / 2, 0])
     frame = "accent" if rng.random() < 0.5 else "main"
     if base == "legs":
-        r = rng.uniform(0.014, 0.03)
-        inset = rng.uniform(0.0, 0.04) + r
-        xs, zs = [-w / 2 + inset, w / 2 - inset], [-d / 2 + inset, d / 2 - inset]
-        _legs(p, xs, zs, h - th, r, rng.random() < 0.5, rng.choice([0.0, rng.uniform(0.01, 0.05)]), frame)
-        if rng.random() < 0.4:  # stretchers between the legs
-            y = rng.uniform(0.1, 0.2)
-            for x in xs:
-                p.cylinder(r * 0.6, [x, y, zs[0]], [x, y, zs[1]], frame)
-            p.cylinder(r * 0.6, [xs[0], y, 0], [xs[1], y, 0], frame)
+        _chair_legs(p, w, d, h - th, frame)
     elif base == "pedestal":
-        r = rng.uniform(0.02, 0.04)
-        p.cylinder(r, [0, 0.07, 0], [0, h - th, 0], "metal")
-        n_spokes, spoke = int(rng.choice([4, 5])), rng.uniform(0.24, 0.32)
-        for k in range(n_spokes):
-            a = 2 * np.pi * k / n_spokes
-            end = [spoke * np.sin(a), 0.05, spoke * np.cos(a)]
-            p.cylinder(0.018, [0, 0.07, 0], end, "dark")
-            if rng.random() < 0.7:
-                p.sphere(0.025, [end[0], 0.025, end[2]], "dark")
-    else:  # sled: two floor runners with uprights
-        r = rng.uniform(0.01, 0.018)
-        for x in (-w / 2 + 0.03, w / 2 - 0.03):
-            p.cylinder(r, [x, r, -d / 2], [x, r, d / 2], "metal")
-            for z in (-d / 2 + 0.04, d / 2 - 0.04):
-                p.cylinder(r, [x, r, z], [x, h - th, z], "metal")
-    # back, leaning back by `tilt` about the seat's rear edge
+        _chair_pedestal(p, h - th)
+    else:
+        _chair_sled(p, w, d, h - th)
+    _chair_back(p, w, d, h, frame)
+    if rng.random() < 0.35:  # arms
+        ah, aw = rng.uniform(0.18, 0.26), rng.uniform(0.03, 0.07)
+        for x in (-w / 2 + aw / 2, w / 2 - aw / 2):
+            p.box([aw, 0.03, d * 0.85], [x, h + ah, -d * 0.05])
+            p.box([0.03, ah, 0.03], [x, h + ah / 2, d * 0.3], frame)
+
+
+def _chair_legs(p: _Parts, w: float, d: float, top: float, frame: str) -> None:
+    """Four legs under a w x d seat whose underside is at y=top, sometimes with stretchers between them."""
+    rng = p.rng
+    r = rng.uniform(0.014, 0.03)
+    inset = rng.uniform(0.0, 0.04) + r
+    xs, zs = [-w / 2 + inset, w / 2 - inset], [-d / 2 + inset, d / 2 - inset]
+    _legs(p, xs, zs, top, r, rng.random() < 0.5, rng.choice([0.0, rng.uniform(0.01, 0.05)]), frame)
+    if rng.random() < 0.4:  # stretchers between the legs
+        y = rng.uniform(0.1, 0.2)
+        for x in xs:
+            p.cylinder(r * 0.6, [x, y, zs[0]], [x, y, zs[1]], frame)
+        p.cylinder(r * 0.6, [xs[0], y, 0], [xs[1], y, 0], frame)
+
+
+def _chair_pedestal(p: _Parts, top: float) -> None:
+    """A central column up to y=top on 4-5 spokes, some with castors."""
+    rng = p.rng
+    r = rng.uniform(0.02, 0.04)
+    p.cylinder(r, [0, 0.07, 0], [0, top, 0], "metal")
+    n_spokes, spoke = int(rng.choice([4, 5])), rng.uniform(0.24, 0.32)
+    for k in range(n_spokes):
+        a = 2 * np.pi * k / n_spokes
+        end = [spoke * np.sin(a), 0.05, spoke * np.cos(a)]
+        p.cylinder(0.018, [0, 0.07, 0], end, "dark")
+        if rng.random() < 0.7:
+            p.sphere(0.025, [end[0], 0.025, end[2]], "dark")
+
+
+def _chair_sled(p: _Parts, w: float, d: float, top: float) -> None:
+    """Two floor runners with uprights up to y=top."""
+    r = p.rng.uniform(0.01, 0.018)
+    for x in (-w / 2 + 0.03, w / 2 - 0.03):
+        p.cylinder(r, [x, r, -d / 2], [x, r, d / 2], "metal")
+        for z in (-d / 2 + 0.04, d / 2 - 0.04):
+            p.cylinder(r, [x, r, z], [x, top, z], "metal")
+
+
+def _chair_back(p: _Parts, w: float, d: float, h: float, frame: str) -> None:
+    """A solid, slatted or ladder back on the rear edge of the seat (top at y=h), leaning back by a random tilt."""
+    rng = p.rng
     back = _Parts(rng)
     back.colors = p.colors
     bh, bt = rng.uniform(0.3, 0.55), rng.uniform(0.02, 0.05)
@@ -221,11 +248,6 @@ def _chair(p: _Parts) -> None:
     transform[:3, 3] = [0, h, -d / 2 + bt / 2]
     for m in back.meshes:
         p.meshes.append(m.apply_transform(transform))
-    if rng.random() < 0.35:  # arms
-        ah, aw = rng.uniform(0.18, 0.26), rng.uniform(0.03, 0.07)
-        for x in (-w / 2 + aw / 2, w / 2 - aw / 2):
-            p.box([aw, 0.03, d * 0.85], [x, h + ah, -d * 0.05])
-            p.box([0.03, ah, 0.03], [x, h + ah / 2, d * 0.3], frame)
 
 
 def _table(p: _Parts) -> None:
@@ -400,6 +422,9 @@ def _lamp(p: _Parts) -> None:
         p.sphere(0.03, [0, 0.2 if kind == "hanging" else 0.04, 0], "light")
 
 
+_SKIN = 0.012  # thickness of an airplane's wings, stabilisers and fins
+
+
 def _airplane(p: _Parts) -> None:
     rng = p.rng
     fighter = rng.random() < 0.3
@@ -419,29 +444,46 @@ def _airplane(p: _Parts) -> None:
     wing_y = rng.choice([-0.6, 0.0, 0.7]) * r
     wing_z = rng.uniform(-0.15, 0.05)
     dihedral = rng.uniform(-0.03, 0.08)
-    th = 0.012
-
-    def wing(
-        z_root: float, y: float, half_span: float, c_root: float, c_tip: float, sweep_: float, dih: float
-    ) -> None:
+    _wings(p, wing_z, wing_y, span / 2, root, tip, sweep, dihedral)
+    _airplane_tail(p, fighter, r, length)
+    if fighter:
+        if rng.random() < 0.6:  # side air intakes
+            for s in (-1, 1):
+                p.box([r * 0.7, r * 1.1, 0.2], [s * r * 1.1, -r * 0.2, 0.1], "dark")
+        return
+    _airplane_engines(p, r, length, span, wing_y, wing_z, sweep, dihedral)
+    if rng.random() < 0.3:  # winglets
         for s in (-1, 1):
-            pts = []
-            for dy in (-th / 2, th / 2):
-                pts += [[0, y + dy, z_root + c_root / 2], [0, y + dy, z_root - c_root / 2]]
-                pts += [
-                    [s * half_span, y + dy + dih * half_span, z_root - sweep_ + c_tip / 2],
-                    [s * half_span, y + dy + dih * half_span, z_root - sweep_ - c_tip / 2],
-                ]
-            p.hull(np.array(pts), "main")
+            x = s * span / 2
+            p.box([0.008, 0.05, tip], [x, wing_y + dihedral * span / 2 + 0.025, wing_z - sweep], "accent")
 
-    wing(wing_z, wing_y, span / 2, root, tip, sweep, dihedral)
+
+def _wings(
+    p: _Parts, z_root: float, y: float, half_span: float, c_root: float, c_tip: float, sweep: float, dihedral: float
+) -> None:
+    """A left and a right wing (or stabiliser): flat tapered hulls from the centre line (chord c_root at z_root,
+    height y) to the tip (chord c_tip, `sweep` further back, raised by dihedral x half_span)."""
+    for s in (-1, 1):
+        pts = []
+        for dy in (-_SKIN / 2, _SKIN / 2):
+            pts += [[0, y + dy, z_root + c_root / 2], [0, y + dy, z_root - c_root / 2]]
+            pts += [
+                [s * half_span, y + dy + dihedral * half_span, z_root - sweep + c_tip / 2],
+                [s * half_span, y + dy + dihedral * half_span, z_root - sweep - c_tip / 2],
+            ]
+        p.hull(np.array(pts), "main")
+
+
+def _airplane_tail(p: _Parts, fighter: bool, r: float, length: float) -> None:
+    """One fin (two on some fighters) and the horizontal stabilisers, on the fuselage or on top of the fin."""
+    rng = p.rng
     tail_z = -length / 2 + 0.08
     t_tail = not fighter and rng.random() < 0.3
     fin_h = rng.uniform(0.12, 0.2)
     fins = [0.0] if not fighter or rng.random() < 0.5 else [-r * 0.8, r * 0.8]
     for x in fins:
         pts = []
-        for dx in (-th / 2, th / 2):
+        for dx in (-_SKIN / 2, _SKIN / 2):
             pts += [
                 [x + dx, r * 0.5, tail_z + 0.15],
                 [x + dx, r * 0.5, tail_z - 0.05],
@@ -450,12 +492,24 @@ def _airplane(p: _Parts) -> None:
             ]
         p.hull(np.array(pts), "accent")
     stab_y = r + fin_h if t_tail else 0.0
-    wing(tail_z, stab_y, rng.uniform(0.12, 0.2), 0.1, 0.05, 0.05, 0.0)
-    if fighter:
-        if rng.random() < 0.6:  # side air intakes
-            for s in (-1, 1):
-                p.box([r * 0.7, r * 1.1, 0.2], [s * r * 1.1, -r * 0.2, 0.1], "dark")
-        return
+    _wings(p, tail_z, stab_y, rng.uniform(0.12, 0.2), 0.1, 0.05, 0.05, 0.0)
+
+
+def _engine_pod(p: _Parts, x: float, y: float, z: float, radius: float) -> None:
+    """A jet engine along z, from z - 0.1 to z + 0.08."""
+    p.revolve(
+        [(0.0, 0.0), (radius * 0.8, 0.0), (radius, 0.3), (radius * 0.9, 1.0), (0.0, 1.0)],
+        [x, y, z - 0.1],
+        [x, y, z + 0.08],
+        "dark",
+    )
+
+
+def _airplane_engines(
+    p: _Parts, r: float, length: float, span: float, wing_y: float, wing_z: float, sweep: float, dihedral: float
+) -> None:
+    """A nose propeller, two engines beside the tail, or two or four under the wings."""
+    rng = p.rng
     engines = rng.choice(["propeller", "under2", "under2", "under4", "rear2"])
     er = rng.uniform(0.02, 0.04)
     if engines == "propeller":  # nose propeller: hub and 2-4 blades
@@ -472,30 +526,13 @@ def _airplane(p: _Parts) -> None:
             )
     elif engines == "rear2":  # engines on pylons beside the tail
         for s in (-1, 1):
-            x, z = s * (r + er * 1.3), -length / 2 + 0.2
-            p.revolve(
-                [(0.0, 0.0), (er * 0.8, 0.0), (er, 0.3), (er * 0.9, 1.0), (0.0, 1.0)],
-                [x, r * 0.5, z - 0.1],
-                [x, r * 0.5, z + 0.08],
-                "dark",
-            )
+            _engine_pod(p, s * (r + er * 1.3), r * 0.5, -length / 2 + 0.2, er)
     else:
         positions = [0.3] if engines == "under2" else [0.25, 0.55]
         for f in positions:
             for s in (-1, 1):
                 x = s * f * span / 2
-                y = wing_y - er * 1.2 + dihedral * abs(x)
-                z = wing_z - sweep * f + 0.05
-                p.revolve(
-                    [(0.0, 0.0), (er * 0.8, 0.0), (er, 0.3), (er * 0.9, 1.0), (0.0, 1.0)],
-                    [x, y, z - 0.1],
-                    [x, y, z + 0.08],
-                    "dark",
-                )
-    if rng.random() < 0.3:  # winglets
-        for s in (-1, 1):
-            x = s * span / 2
-            p.box([0.008, 0.05, tip], [x, wing_y + dihedral * span / 2 + 0.025, wing_z - sweep], "accent")
+                _engine_pod(p, x, wing_y - er * 1.2 + dihedral * abs(x), wing_z - sweep * f + 0.05, er)
 
 
 def _car(p: _Parts) -> None:
@@ -520,7 +557,38 @@ def _car(p: _Parts) -> None:
             [x, (y0 + y1) / 2, length / 2],
         ]
     p.hull(np.array(pts), "main")
-    # cabin (greenhouse): a trapezoid in the side view extruded across the width
+    front, back, cw, cabin_h = _car_cabin(p, kind, length, width, y1)
+    if kind == "pickup":
+        _pickup_bed(p, length, width, y1, back)
+    wb = length * rng.uniform(0.3, 0.38)
+    for z in (-wb, wb):
+        for s in (-1, 1):
+            x = s * (width / 2 - rng.uniform(0.05, 0.12))
+            p.cylinder(wheel_r, [x - 0.11, wheel_r, z], [x + 0.11, wheel_r, z], "dark")
+    if rng.random() < 0.25:  # rear spoiler
+        p.box([width * 0.9, 0.03, 0.2], [0, y1 + 0.18, -length / 2 + 0.12], "dark")
+        for x in (-width * 0.3, width * 0.3):
+            p.box([0.04, 0.18, 0.05], [x, y1 + 0.09, -length / 2 + 0.12], "dark")
+    if kind in ("suv", "van") and rng.random() < 0.4:  # roof rack
+        for x in (-cw * 0.4, cw * 0.4):
+            p.box([0.04, 0.05, (front - back) * 0.7], [x, y1 + cabin_h + 0.03, (front + back) / 2], "metal")
+
+
+def _pickup_bed(p: _Parts, length: float, width: float, y1: float, cabin_back: float) -> None:
+    """An open bed behind the cabin, on a body whose top is at y=y1: walls around the rear."""
+    wall = 0.05
+    bed_h = p.rng.uniform(0.25, 0.4)
+    z0, z1 = cabin_back - 0.05, -length / 2
+    zc = (z0 + z1) / 2
+    for x in (-width / 2 + wall / 2, width / 2 - wall / 2):
+        p.box([wall, bed_h, z0 - z1], [x, y1 + bed_h / 2, zc])
+    p.box([width, bed_h, wall], [0, y1 + bed_h / 2, z1 + wall / 2])
+
+
+def _car_cabin(p: _Parts, kind: str, length: float, width: float, y1: float) -> tuple[float, float, float, float]:
+    """The cabin (greenhouse) on a body whose top is at y=y1: a trapezoid in the side view extruded across the
+    width. Returns its (front z, back z, width, height)."""
+    rng = p.rng
     cabin_h = {
         "van": rng.uniform(0.8, 1.1),
         "suv": rng.uniform(0.6, 0.8),
@@ -541,26 +609,7 @@ def _car(p: _Parts) -> None:
             [x, y1 + cabin_h, front - rake],
         ]
     p.hull(np.array(pts), "dark" if rng.random() < 0.3 else "accent")
-    if kind == "pickup":  # open bed: walls around the rear
-        wall = 0.05
-        bed_h = rng.uniform(0.25, 0.4)
-        z0, z1 = back - 0.05, -length / 2
-        zc = (z0 + z1) / 2
-        for x in (-width / 2 + wall / 2, width / 2 - wall / 2):
-            p.box([wall, bed_h, z0 - z1], [x, y1 + bed_h / 2, zc])
-        p.box([width, bed_h, wall], [0, y1 + bed_h / 2, z1 + wall / 2])
-    wb = length * rng.uniform(0.3, 0.38)
-    for z in (-wb, wb):
-        for s in (-1, 1):
-            x = s * (width / 2 - rng.uniform(0.05, 0.12))
-            p.cylinder(wheel_r, [x - 0.11, wheel_r, z], [x + 0.11, wheel_r, z], "dark")
-    if rng.random() < 0.25:  # rear spoiler
-        p.box([width * 0.9, 0.03, 0.2], [0, y1 + 0.18, -length / 2 + 0.12], "dark")
-        for x in (-width * 0.3, width * 0.3):
-            p.box([0.04, 0.18, 0.05], [x, y1 + 0.09, -length / 2 + 0.12], "dark")
-    if kind in ("suv", "van") and rng.random() < 0.4:  # roof rack
-        for x in (-cw * 0.4, cw * 0.4):
-            p.box([0.04, 0.05, (front - back) * 0.7], [x, y1 + cabin_h + 0.03, (front + back) / 2], "metal")
+    return front, back, cw, cabin_h
 
 
 def _bench(p: _Parts) -> None:
@@ -576,35 +625,47 @@ def _bench(p: _Parts) -> None:
             p.box([w, th, sw], [0, h - th / 2, z])
     support = rng.choice(["legs", "panels", "frame"])
     frame = "accent" if rng.random() < 0.6 else "main"
+    _bench_support(p, support, w, d, h - th, frame)
+    if rng.random() < 0.6:  # backrest
+        _bench_back(p, w, d, h, frame)
+    if rng.random() < 0.3:  # arms
+        for x in (-w / 2 + 0.04, w / 2 - 0.04):
+            p.box([0.06, 0.04, d], [x, h + 0.22, 0], frame)
+            p.box([0.04, 0.22, 0.04], [x, h + 0.11, d / 2 - 0.05], frame)
+
+
+def _bench_support(p: _Parts, support: str, w: float, d: float, top: float, frame: str) -> None:
+    """What holds a w x d seat whose underside is at y=top: "legs" (2-3 pairs), "panels" or metal A-"frame"s."""
+    rng = p.rng
     if support == "legs":
         n_pairs = 2 if w < 1.5 else int(rng.choice([2, 3]))
         r = rng.uniform(0.02, 0.04)
         xs = np.linspace(-w / 2 + 0.08, w / 2 - 0.08, n_pairs)
         for x in xs:
             for z in (-d / 2 + 0.05, d / 2 - 0.05):
-                p.box([2 * r, h - th, 2 * r], [x, (h - th) / 2, z], frame)
+                p.box([2 * r, top, 2 * r], [x, top / 2, z], frame)
     elif support == "panels":
         for x in (-w / 2 + 0.1, w / 2 - 0.1):
-            p.box([rng.uniform(0.03, 0.08), h - th, d * 0.9], [x, (h - th) / 2, 0], frame)
+            p.box([rng.uniform(0.03, 0.08), top, d * 0.9], [x, top / 2, 0], frame)
     else:  # metal A-frames
         r = rng.uniform(0.012, 0.02)
         for x in (-w / 2 + 0.12, w / 2 - 0.12):
-            p.cylinder(r, [x, 0, -d / 2], [x, h - th, 0], "metal")
-            p.cylinder(r, [x, 0, d / 2], [x, h - th, 0], "metal")
+            p.cylinder(r, [x, 0, -d / 2], [x, top, 0], "metal")
+            p.cylinder(r, [x, 0, d / 2], [x, top, 0], "metal")
             p.cylinder(r, [x, 0.01, -d / 2], [x, 0.01, d / 2], "metal")
-    if rng.random() < 0.6:  # backrest
-        bh = rng.uniform(0.25, 0.45)
-        for x in (-w / 2 + 0.1, w / 2 - 0.1):
-            p.box([0.05, bh + 0.05, 0.04], [x, h + bh / 2, -d / 2 + 0.02], frame)
-        if rng.random() < 0.5:
-            p.box([w, bh * 0.7, 0.03], [0, h + bh * 0.55, -d / 2 + 0.04])
-        else:
-            for y in np.linspace(h + 0.08, h + bh, int(rng.integers(2, 5))):
-                p.box([w, 0.06, 0.03], [0, y, -d / 2 + 0.04])
-    if rng.random() < 0.3:  # arms
-        for x in (-w / 2 + 0.04, w / 2 - 0.04):
-            p.box([0.06, 0.04, d], [x, h + 0.22, 0], frame)
-            p.box([0.04, 0.22, 0.04], [x, h + 0.11, d / 2 - 0.05], frame)
+
+
+def _bench_back(p: _Parts, w: float, d: float, h: float, frame: str) -> None:
+    """A backrest on two posts at the rear of the seat (top at y=h): one board or 2-4 rails."""
+    rng = p.rng
+    bh = rng.uniform(0.25, 0.45)
+    for x in (-w / 2 + 0.1, w / 2 - 0.1):
+        p.box([0.05, bh + 0.05, 0.04], [x, h + bh / 2, -d / 2 + 0.02], frame)
+    if rng.random() < 0.5:
+        p.box([w, bh * 0.7, 0.03], [0, h + bh * 0.55, -d / 2 + 0.04])
+    else:
+        for y in np.linspace(h + 0.08, h + bh, int(rng.integers(2, 5))):
+            p.box([w, 0.06, 0.03], [0, y, -d / 2 + 0.04])
 
 
 def _cabinet(p: _Parts) -> None:
@@ -786,65 +847,77 @@ def _rifle(p: _Parts) -> None:
 
 
 def _telephone(p: _Parts) -> None:
+    kind = p.rng.choice(["smartphone", "smartphone", "smartphone", "desk", "feature"])
+    {"smartphone": _smartphone, "desk": _desk_phone, "feature": _feature_phone}[kind](p)
+
+
+def _smartphone(p: _Parts) -> None:
+    """A rounded slab with a screen and often a camera bump, standing upright, screen towards +z."""
     rng = p.rng
-    kind = rng.choice(["smartphone", "smartphone", "smartphone", "desk", "feature"])
-    if kind == "smartphone":
-        w, h, t = rng.uniform(0.065, 0.08), rng.uniform(0.13, 0.165), rng.uniform(0.007, 0.011)
-        # standing upright, screen towards +z
-        slab = _Parts(rng)
-        slab.colors = p.colors
-        _slab(slab, [w, t, h], [0, 0, 0], rng.uniform(0.004, 0.012), "main")
-        slab.box([w * 0.92, 0.001, h * 0.9], [0, t / 2, 0], [0.05, 0.05, 0.07])
-        if rng.random() < 0.7:  # camera bump, upper back (slab z maps to -y before the lift)
-            slab.box([w * 0.35, 0.003, w * 0.35], [-w * 0.25, -t / 2 - 0.001, -h * 0.35], "dark")
-        transform = np.eye(4)
-        transform[:3, :3] = _rot_x(np.pi / 2)
-        transform[:3, 3] = [0, h / 2, 0]
-        p.meshes += [m.apply_transform(transform) for m in slab.meshes]
-    elif kind == "desk":
-        w, d = rng.uniform(0.18, 0.24), rng.uniform(0.18, 0.24)
-        hf, hb = rng.uniform(0.03, 0.05), rng.uniform(0.07, 0.1)
-        pts = [[sx * w / 2, 0, sz * d / 2] for sx in (-1, 1) for sz in (-1, 1)]
-        pts += [[sx * w / 2, hf, d / 2] for sx in (-1, 1)] + [[sx * w / 2, hb, -d / 2] for sx in (-1, 1)]
-        p.hull(np.array(pts))
-        hl = w * rng.uniform(0.9, 1.1)
-        y = hb + 0.025
-        p.cylinder(0.015, [-hl / 2 + 0.03, y, -d * 0.3], [hl / 2 - 0.03, y, -d * 0.3], "dark")
-        for x in (-hl / 2 + 0.03, hl / 2 - 0.03):
-            p.box([0.05, 0.03, 0.045], [x, y - 0.01, -d * 0.3], "dark")
-        for i in range(3):
-            for j in range(4):
-                p.box(
-                    [0.02, 0.01, 0.015],
-                    [(i - 1) * 0.03, hf + (hb - hf) * (0.25 + 0.12 * j), d * 0.35 - 0.035 * j],
-                    "light",
-                )
-    else:  # feature phone with keypad, optionally a flip phone
-        w, h, t = rng.uniform(0.045, 0.055), rng.uniform(0.1, 0.12), rng.uniform(0.012, 0.02)
-        flip = rng.random() < 0.4
-        lower = h / 2 if flip else h
-        p.box([w, lower, t], [0, lower / 2, 0])
-        for i in range(3):
-            for j in range(4):
-                p.box([0.009, 0.006, 0.003], [(i - 1) * 0.013, 0.012 + j * 0.01, t / 2 + 0.001], "light")
-        if flip:  # upper half opened about the hinge
-            upper = _Parts(rng)
-            upper.colors = p.colors
-            upper.box([w, h / 2, t * 0.8], [0, h / 4, 0])
-            upper.box([w * 0.8, h * 0.3, 0.002], [0, h / 4, t * 0.4], [0.05, 0.05, 0.07])
-            transform = np.eye(4)
-            transform[:3, :3] = _rot_x(rng.uniform(0.1, 0.35))
-            transform[:3, 3] = [0, lower, -t * 0.3]
-            p.meshes += [m.apply_transform(transform) for m in upper.meshes]
-        else:
-            p.box([w * 0.8, h * 0.3, 0.002], [0, h * 0.72, t / 2], [0.05, 0.05, 0.07])
-        if rng.random() < 0.5:
-            p.cylinder(
-                0.004,
-                [w * 0.3, h * (0.5 if flip else 1.0), 0],
-                [w * 0.3, h * (0.5 if flip else 1.0) + 0.04, 0],
-                "dark",
+    w, h, t = rng.uniform(0.065, 0.08), rng.uniform(0.13, 0.165), rng.uniform(0.007, 0.011)
+    slab = _Parts(rng)
+    slab.colors = p.colors
+    _slab(slab, [w, t, h], [0, 0, 0], rng.uniform(0.004, 0.012), "main")
+    slab.box([w * 0.92, 0.001, h * 0.9], [0, t / 2, 0], [0.05, 0.05, 0.07])
+    if rng.random() < 0.7:  # camera bump, upper back (slab z maps to -y before the lift)
+        slab.box([w * 0.35, 0.003, w * 0.35], [-w * 0.25, -t / 2 - 0.001, -h * 0.35], "dark")
+    transform = np.eye(4)
+    transform[:3, :3] = _rot_x(np.pi / 2)
+    transform[:3, 3] = [0, h / 2, 0]
+    p.meshes += [m.apply_transform(transform) for m in slab.meshes]
+
+
+def _desk_phone(p: _Parts) -> None:
+    """A wedge-shaped base with a handset across its back and a 3 x 4 keypad."""
+    rng = p.rng
+    w, d = rng.uniform(0.18, 0.24), rng.uniform(0.18, 0.24)
+    hf, hb = rng.uniform(0.03, 0.05), rng.uniform(0.07, 0.1)
+    pts = [[sx * w / 2, 0, sz * d / 2] for sx in (-1, 1) for sz in (-1, 1)]
+    pts += [[sx * w / 2, hf, d / 2] for sx in (-1, 1)] + [[sx * w / 2, hb, -d / 2] for sx in (-1, 1)]
+    p.hull(np.array(pts))
+    hl = w * rng.uniform(0.9, 1.1)
+    y = hb + 0.025
+    p.cylinder(0.015, [-hl / 2 + 0.03, y, -d * 0.3], [hl / 2 - 0.03, y, -d * 0.3], "dark")
+    for x in (-hl / 2 + 0.03, hl / 2 - 0.03):
+        p.box([0.05, 0.03, 0.045], [x, y - 0.01, -d * 0.3], "dark")
+    for i in range(3):
+        for j in range(4):
+            p.box(
+                [0.02, 0.01, 0.015],
+                [(i - 1) * 0.03, hf + (hb - hf) * (0.25 + 0.12 * j), d * 0.35 - 0.035 * j],
+                "light",
             )
+
+
+def _feature_phone(p: _Parts) -> None:
+    """A feature phone with a keypad, optionally a flip phone (upper half opened about the hinge), some with an
+    antenna."""
+    rng = p.rng
+    w, h, t = rng.uniform(0.045, 0.055), rng.uniform(0.1, 0.12), rng.uniform(0.012, 0.02)
+    flip = rng.random() < 0.4
+    lower = h / 2 if flip else h
+    p.box([w, lower, t], [0, lower / 2, 0])
+    for i in range(3):
+        for j in range(4):
+            p.box([0.009, 0.006, 0.003], [(i - 1) * 0.013, 0.012 + j * 0.01, t / 2 + 0.001], "light")
+    if flip:  # upper half opened about the hinge
+        upper = _Parts(rng)
+        upper.colors = p.colors
+        upper.box([w, h / 2, t * 0.8], [0, h / 4, 0])
+        upper.box([w * 0.8, h * 0.3, 0.002], [0, h / 4, t * 0.4], [0.05, 0.05, 0.07])
+        transform = np.eye(4)
+        transform[:3, :3] = _rot_x(rng.uniform(0.1, 0.35))
+        transform[:3, 3] = [0, lower, -t * 0.3]
+        p.meshes += [m.apply_transform(transform) for m in upper.meshes]
+    else:
+        p.box([w * 0.8, h * 0.3, 0.002], [0, h * 0.72, t / 2], [0.05, 0.05, 0.07])
+    if rng.random() < 0.5:
+        p.cylinder(
+            0.004,
+            [w * 0.3, h * (0.5 if flip else 1.0), 0],
+            [w * 0.3, h * (0.5 if flip else 1.0) + 0.04, 0],
+            "dark",
+        )
 
 
 def _vessel(p: _Parts) -> None:
