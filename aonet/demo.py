@@ -17,6 +17,7 @@ import atexit
 import collections
 import csv
 import errno
+import functools
 import logging
 import os
 import random
@@ -32,6 +33,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from aonet.errors import AonetError
 
 log = logging.getLogger(__name__)
 
@@ -271,6 +274,215 @@ def _save_png(array: np.ndarray, path: Path) -> Path:
     return path
 
 
+# ------------------------------------------------------------------------------------------------- request handlers
+
+
+def _check_upload_size(image: str, max_upload_mb: float) -> None:
+    """Raise AonetError naming the file when it is larger than the upload limit."""
+    if os.path.getsize(image) > int(max_upload_mb * 1e6):
+        raise AonetError(f"{Path(image).name}: larger than the {max_upload_mb:g} MB upload limit")
+
+
+def demo_labels(labels: tuple[str | None, str | None], compare: Any | None) -> tuple[str, str | None]:
+    """Display names of (reconstructor, compare): "model A" / "model B" by default, None for a missing compare
+    model, prefixed "A: " / "B: " when both are the same."""
+    label_a = labels[0] or "model A"
+    label_b = (labels[1] or "model B") if compare is not None else None
+    if label_a == label_b:
+        label_a, label_b = f"A: {label_a}", f"B: {label_b}"
+    return label_a, label_b
+
+
+class Reconstructions:
+    """The demo's reconstruction requests, without Gradio: photo -> files for the page, user errors as AonetError.
+
+    Args:
+        reconstructor: the main `Reconstructor`; compare: the second one (or None).
+        labels: display names of (reconstructor, compare), see `demo_labels`.
+        results: where the files a request writes are published (see `ResultFiles`).
+        max_upload_mb: uploads larger than this are refused.
+    """
+
+    def __init__(self, reconstructor: Any, compare: Any | None, labels: tuple[str, str | None],
+                 results: ResultFiles, *, max_upload_mb: float):
+        self.reconstructor, self.compare, self.labels = reconstructor, compare, labels
+        self.results, self.max_upload_mb = results, max_upload_mb
+        self.lock = threading.Lock()  # one reconstruction per model at a time (torch threads are shared anyway)
+
+    def run_one(self, rec: Any, image: str, category: str | None, tag: str) -> tuple[Any, Path, Path]:
+        """Reconstruct and write the viewer (.glb) and download (.obj) meshes into the work folder."""
+        from aonet.reconstruct import export_mesh
+
+        with self.lock:
+            result = rec.run(image, category=category, name=Path(image).name)
+        if len(result.mesh.faces) == 0:
+            raise AonetError(f"{tag}: the predicted mesh is empty at threshold {rec.threshold_for(result.route.model)}")
+        view = export_mesh(result.mesh, self.results.path(tag, ".glb"))
+        try:
+            download = export_mesh(result.mesh, self.results.path(tag, ".obj"))
+        except BaseException:
+            view.unlink(missing_ok=True)
+            raise
+        return result, view, download
+
+    def reconstruct(self, image: str | None, category: str = "auto") -> tuple:
+        """Image file -> (viewer mesh, download, compare viewer mesh, compare download, framed input, attention
+        overlay, details markdown); the files are published, their paths returned (None: not made).
+
+        Raises:
+            AonetError: no image, a bad or too large file, an empty mesh, or (logged with its traceback) any
+                unexpected failure, as "reconstruction failed: ...". A failed request leaves no files.
+        """
+        if not image:
+            raise AonetError("Upload an image or pick an example first.")
+        written: list[Path] = []  # this request's files, deleted if it fails
+        try:
+            _check_upload_size(image, self.max_upload_mb)
+            cat = None if not category or category == "auto" else category.rsplit("(", 1)[-1].rstrip(")")
+            files, text = self._reconstruct_files(image, cat, written)
+            served = self.results.add(files)
+            written = []
+            return (*served, text)
+        except AonetError:
+            raise
+        except FileNotFoundError as exc:
+            raise AonetError(str(exc)) from None
+        except Exception as exc:  # unexpected: log it, tell the user, keep serving
+            log.exception("reconstruction failed")
+            raise AonetError(f"reconstruction failed: {type(exc).__name__}: {exc}") from None
+        finally:
+            for path in written:
+                path.unlink(missing_ok=True)
+
+    def _reconstruct_files(self, image: str, category: str | None,
+                           written: list[Path]) -> tuple[list[Path | None], str]:
+        """Run both models; returns the six result files (see `reconstruct`) and the details markdown. Every file
+        written is appended to `written` at once (the caller deletes them if the request fails)."""
+        label_a, label_b = self.labels
+        result, view, download = self.run_one(self.reconstructor, image, category, "a")
+        written += [view, download]
+        text = [details_markdown(result, label_a, self.reconstructor)]
+        overlay = attention_overlay(self.reconstructor.models[result.route.model], result.image)
+        c_view = c_download = None
+        if self.compare is not None:
+            c_result, c_view, c_download = self.run_one(self.compare, image, None, "b")
+            written += [c_view, c_download]
+            text.append(details_markdown(c_result, label_b, self.compare))
+            if overlay is None:
+                overlay = attention_overlay(next(iter(self.compare.models.values())), c_result.image)
+        framed = (result.image.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+        framed_png = _save_png(framed, self.results.path("framed", ".png"))
+        written.append(framed_png)
+        overlay_png = None
+        if overlay is None:
+            text.append("_No attention blocks in these models, so no attention map._")
+        else:
+            overlay_png = _save_png(overlay, self.results.path("attention", ".png"))
+            written.append(overlay_png)
+        return [view, download, c_view, c_download, framed_png, overlay_png], "\n\n".join(text)
+
+    def show_upload(self, image: str | None) -> np.ndarray | None:
+        """Uploaded file -> the upright image as decoded by aonet, at most 512 px (AonetError: why it cannot be
+        used)."""
+        from aonet.images import open_image
+
+        if not image:
+            return None
+        try:
+            _check_upload_size(image, self.max_upload_mb)
+            rgba, _, _ = open_image(image, name=Path(image).name, first_frame=self.reconstructor.image.first_frame)
+        except FileNotFoundError as exc:
+            raise AonetError(str(exc)) from None
+        rgba.thumbnail((512, 512))
+        return np.asarray(rgba)
+
+    def study_mesh(self, label: str, image: str) -> str:
+        """The published viewer mesh of the model named `label` for `image`, pinned (reused by every session)."""
+        rec = self.reconstructor if label == self.labels[0] else self.compare
+        _, view, download = self.run_one(rec, image, None, "s")
+        download.unlink(missing_ok=True)
+        return self.results.add([view], pinned=True)[0]
+
+
+class UserStudy:
+    """The paper's pairwise user study, without Gradio: a state machine over one browser session's state.
+
+    The state is a plain dict (Gradio keeps one per session in a `gr.State`): "session" (a random id), "voted"
+    (the pairs voted on), "current" (the pair shown, or None), "left" / "right" (the model labels shown on each
+    side). Every method takes the state and returns a new one; the pair a session sees next is drawn from the pairs
+    it has not voted on, with left and right shuffled, reproducibly from its session id and vote count.
+
+    Args:
+        pairs: the images to compare the two models on.
+        labels: the two models' labels; the second None when there is one model (no study then).
+        votes: where votes are appended.
+        mesh: (label, image) -> the viewer mesh of that model for that image; called once per pair, then cached.
+    """
+
+    def __init__(self, pairs: list[str], labels: tuple[str, str | None], votes: VoteBook,
+                 mesh: Callable[[str, str], str]):
+        self.pairs, self.labels, self.votes, self._make_mesh = list(pairs), labels, votes, mesh
+        self._meshes: dict[tuple[str, str], str] = {}
+
+    def mesh(self, label: str, image: str) -> str:
+        """The viewer mesh of model `label` for `image` (made on first use)."""
+        key = (label, image)
+        if key not in self._meshes:
+            self._meshes[key] = self._make_mesh(label, image)
+        return self._meshes[key]
+
+    def next_pair(self, state: dict | None) -> tuple[str | None, str | None, str | None, str, dict]:
+        """-> (image, left mesh, right mesh, status, state). Picks a pair this session has not voted on.
+
+        Raises:
+            AonetError: a mesh could not be made.
+        """
+        state = dict(state or {})
+        state.setdefault("session", uuid.uuid4().hex[:12])
+        voted = set(state.get("voted", []))
+        remaining = [p for p in self.pairs if p not in voted]
+        if self.labels[1] is None:
+            return None, None, None, "The user study needs two models: start the demo with `--compare RUN`.", state
+        if not remaining:
+            state["current"] = None
+            return None, None, None, f"You have voted on all {len(self.pairs)} pairs — thank you!", state
+        rng = random.Random(f"{state['session']}-{len(voted)}")
+        pair = rng.choice(remaining)
+        label_a, label_b = self.labels
+        left, right = (label_a, label_b) if rng.random() < 0.5 else (label_b, label_a)
+        left_mesh, right_mesh = self.mesh(left, pair), self.mesh(right, pair)
+        state.update(current=pair, left=left, right=right)
+        status = f"Pair {len(voted) + 1} of {len(self.pairs)}. {QUESTION}"
+        return pair, left_mesh, right_mesh, status, state
+
+    def vote(self, side: str, state: dict | None) -> tuple[str | None, str | None, str | None, str, dict, str]:
+        """Record a vote for "left" or "right" on the current pair; -> `next_pair`'s outputs and the tally.
+
+        Raises:
+            AonetError: a bad side, no current pair, or a pair this session already voted on (one vote per pair).
+        """
+        state = dict(state or {})
+        pair = state.get("current")
+        if side not in ("left", "right"):
+            raise AonetError("vote must be 'left' or 'right'")
+        if not pair:
+            raise AonetError("No pair to vote on: press 'Next pair'.")
+        voted = list(state.get("voted", []))
+        if pair in voted:
+            raise AonetError("You already voted on this pair.")
+        choice = state["left"] if side == "left" else state["right"]
+        self.votes.append(state["session"], Path(pair).name, state["left"], state["right"], choice)
+        state["voted"] = voted + [pair]
+        state["current"] = None
+        return (*self.next_pair(state), self.votes.tally_markdown())
+
+    def vote_left(self, state: dict | None) -> tuple:
+        return self.vote("left", state)
+
+    def vote_right(self, state: dict | None) -> tuple:
+        return self.vote("right", state)
+
+
 # ------------------------------------------------------------------------------------------------- the app
 
 
@@ -309,7 +521,6 @@ def build_demo(
     Returns:
         gr.Blocks (not launched; see `launch`; `close_demo` stops it and deletes its files).
     """
-    from aonet.errors import AonetError
     from aonet.images import IMAGE_SUFFIXES
 
     if concurrency < 1:
@@ -334,236 +545,138 @@ def build_demo(
     return demo
 
 
-def _build_app(reconstructor: Any, *, compare: Any | None, labels: tuple[str | None, str | None],
-               examples: list | None, votes_path: str | os.PathLike, concurrency: int, max_upload_mb: float,
-               work: Path, results: ResultFiles, cache_max_age_s: int):
-    """The body of `build_demo` (see there), once the arguments are checked and the work folder exists."""
-    os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
+def _user_error(message: str) -> Exception:
+    """A message for the page; the server log gets no traceback for it (bad input is not a server fault)."""
     import gradio as gr
 
-    from aonet import threads
+    try:
+        return gr.Error(message, print_exception=False)
+    except TypeError:  # Gradio versions without print_exception
+        return gr.Error(message)
 
-    threads.split_cores(concurrency)  # concurrent requests share the cores (each runs torch's intra-op threads)
 
-    from aonet.errors import AonetError
-    from aonet.images import open_image
-    from aonet.reconstruct import export_mesh
+def _page_errors(handler: Callable) -> Callable:
+    """`handler` with its AonetErrors shown in the page (as gr.Error); same name and signature for Gradio."""
 
-    label_a = labels[0] or "model A"
-    label_b = (labels[1] or "model B") if compare is not None else None
-    if label_a == label_b:
-        label_a, label_b = f"A: {label_a}", f"B: {label_b}"
-    if examples is None:
+    @functools.wraps(handler)
+    def wrapped(*args: Any, **kwargs: Any) -> Any:
         try:
-            example_paths = example_images(work / "examples")
-        except Exception as exc:  # examples are a convenience; never block the demo
-            log.warning("could not render example images: %s", exc)
-            example_paths = []
-    else:
-        example_paths = [Path(p) for p in examples]
-    for rec in (reconstructor, compare):  # with --compile, compile now rather than on the first visitor's image
+            return handler(*args, **kwargs)
+        except AonetError as exc:
+            raise _user_error(str(exc)) from None
+
+    return wrapped
+
+
+def _example_paths(examples: list | None, work: Path) -> list[Path]:
+    """The example images: the given ones, or synthetic renders in the work folder (none if rendering fails)."""
+    if examples is not None:
+        return [Path(p) for p in examples]
+    try:
+        return example_images(work / "examples")
+    except Exception as exc:  # examples are a convenience; never block the demo
+        log.warning("could not render example images: %s", exc)
+        return []
+
+
+def _warm_up(recs: tuple[Any, ...], example_paths: list[Path]) -> None:
+    """With --compile, compile now (on the first example) rather than on the first visitor's image."""
+    for rec in recs:
         if rec is not None and rec.extract.compile and example_paths:
             log.info("warming up (torch.compile) on %s", example_paths[0].name)
             try:
                 rec.run(example_paths[0])
             except AonetError as exc:
                 log.warning("warm-up on %s failed: %s", example_paths[0].name, exc)
+
+
+def _build_app(reconstructor: Any, *, compare: Any | None, labels: tuple[str | None, str | None],
+               examples: list | None, votes_path: str | os.PathLike, concurrency: int, max_upload_mb: float,
+               work: Path, results: ResultFiles, cache_max_age_s: int):
+    """The body of `build_demo` (see there), once the arguments are checked and the work folder exists: the
+    page's components and their callbacks (the handlers are `Reconstructions` and `UserStudy`)."""
+    os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
+    import gradio as gr
+
+    from aonet import threads
+
+    threads.split_cores(concurrency)  # concurrent requests share the cores (each runs torch's intra-op threads)
+    names = demo_labels(labels, compare)
+    example_paths = _example_paths(examples, work)
+    _warm_up((reconstructor, compare), example_paths)
+    handlers = Reconstructions(reconstructor, compare, names, results, max_upload_mb=max_upload_mb)
     votes = VoteBook(Path(votes_path))
-    lock = threading.Lock()  # one reconstruction per model at a time (torch threads are shared anyway)
-    max_bytes = int(max_upload_mb * 1e6)
-    category_choices = ["auto"] + [f"{reconstructor.category_name(s)} ({s})" for s in reconstructor.categories]
-
-    def user_error(message: str) -> Exception:
-        """A message for the page; the server log gets no traceback for it (bad input is not a server fault)."""
-        try:
-            return gr.Error(message, print_exception=False)
-        except TypeError:  # Gradio versions without print_exception
-            return gr.Error(message)
-
-    def run_one(rec: Any, image: str, category: str | None, tag: str) -> tuple[Any, Path, Path]:
-        """Reconstruct and write the viewer (.glb) and download (.obj) meshes into the work folder."""
-        with lock:
-            result = rec.run(image, category=category, name=Path(image).name)
-        if len(result.mesh.faces) == 0:
-            raise AonetError(f"{tag}: the predicted mesh is empty at threshold {rec.threshold_for(result.route.model)}")
-        view = export_mesh(result.mesh, results.path(tag, ".glb"))
-        try:
-            download = export_mesh(result.mesh, results.path(tag, ".obj"))
-        except BaseException:
-            view.unlink(missing_ok=True)
-            raise
-        return result, view, download
-
-    def reconstruct(image: str | None, category: str = "auto"):
-        """Image file -> (viewer mesh, download, compare viewer mesh, compare download, framed input,
-        attention overlay, details)."""
-        if not image:
-            raise user_error("Upload an image or pick an example first.")
-        written: list[Path] = []  # this request's files, deleted if it fails
-        try:
-            if os.path.getsize(image) > max_bytes:
-                raise AonetError(f"{Path(image).name}: larger than the {max_upload_mb:g} MB upload limit")
-            cat = None if not category or category == "auto" else category.rsplit("(", 1)[-1].rstrip(")")
-            result, view, download = run_one(reconstructor, image, cat, "a")
-            written += [view, download]
-            text = [details_markdown(result, label_a, reconstructor)]
-            model = reconstructor.models[result.route.model]
-            overlay = attention_overlay(model, result.image)
-            c_view = c_download = None
-            if compare is not None:
-                c_result, c_view, c_download = run_one(compare, image, None, "b")
-                written += [c_view, c_download]
-                text.append(details_markdown(c_result, label_b, compare))
-                if overlay is None:
-                    overlay = attention_overlay(next(iter(compare.models.values())), c_result.image)
-            framed = (result.image.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
-            framed_png = _save_png(framed, results.path("framed", ".png"))
-            written.append(framed_png)
-            overlay_png = None
-            if overlay is None:
-                text.append("_No attention blocks in these models, so no attention map._")
-            else:
-                overlay_png = _save_png(overlay, results.path("attention", ".png"))
-                written.append(overlay_png)
-            served = results.add([view, download, c_view, c_download, framed_png, overlay_png])
-            written = []
-            return (*served[:4], *served[4:], "\n\n".join(text))
-        except (AonetError, FileNotFoundError) as exc:
-            raise user_error(str(exc)) from None
-        except Exception as exc:  # unexpected: log it, tell the user, keep serving
-            log.exception("reconstruction failed")
-            raise user_error(f"reconstruction failed: {type(exc).__name__}: {exc}") from None
-        finally:
-            for path in written:
-                path.unlink(missing_ok=True)
-
-    def show_upload(image: str | None):
-        """Uploaded file -> the upright image as decoded by aonet (or the reason it cannot be used)."""
-        if not image:
-            return None
-        try:
-            if os.path.getsize(image) > max_bytes:
-                raise AonetError(f"{Path(image).name}: larger than the {max_upload_mb:g} MB upload limit")
-            rgba, _, _ = open_image(image, name=Path(image).name, first_frame=reconstructor.image.first_frame)
-        except (AonetError, FileNotFoundError) as exc:
-            raise user_error(str(exc)) from None
-        rgba.thumbnail((512, 512))
-        return np.asarray(rgba)
-
-    # ----------------------------------------------------------------------------------- user study
-    study_pairs = [str(p) for p in example_paths]
-    cache: dict[tuple[str, str], str] = {}
-
-    def mesh_for(which: str, image: str) -> str:
-        key = (which, image)
-        if key not in cache:
-            rec = reconstructor if which == label_a else compare
-            _, view, download = run_one(rec, image, None, "s")
-            download.unlink(missing_ok=True)
-            cache[key] = results.add([view], pinned=True)[0]
-        return cache[key]
-
-    def next_pair(state: dict | None):
-        """-> (image, left mesh, right mesh, status, state). Picks a pair this session has not voted on."""
-        state = dict(state or {})
-        state.setdefault("session", uuid.uuid4().hex[:12])  # gr.State is per browser session
-        voted = set(state.get("voted", []))
-        remaining = [p for p in study_pairs if p not in voted]
-        if compare is None:
-            return None, None, None, "The user study needs two models: start the demo with `--compare RUN`.", state
-        if not remaining:
-            state["current"] = None
-            return None, None, None, f"You have voted on all {len(study_pairs)} pairs — thank you!", state
-        rng = random.Random(f"{state['session']}-{len(voted)}")
-        pair = rng.choice(remaining)
-        left, right = (label_a, label_b) if rng.random() < 0.5 else (label_b, label_a)
-        try:
-            left_mesh, right_mesh = mesh_for(left, pair), mesh_for(right, pair)
-        except AonetError as exc:
-            raise user_error(str(exc)) from None
-        state.update(current=pair, left=left, right=right)
-        status = f"Pair {len(voted) + 1} of {len(study_pairs)}. {QUESTION}"
-        return pair, left_mesh, right_mesh, status, state
-
-    def vote(side: str, state: dict | None):
-        """Record a vote for "left" or "right" on the current pair, then show the next pair and the tally."""
-        state = dict(state or {})
-        pair = state.get("current")
-        if side not in ("left", "right"):
-            raise user_error("vote must be 'left' or 'right'")
-        if not pair:
-            raise user_error("No pair to vote on: press 'Next pair'.")
-        voted = list(state.get("voted", []))
-        if pair in voted:  # one vote per pair per session
-            raise user_error("You already voted on this pair.")
-        choice = state["left"] if side == "left" else state["right"]
-        votes.append(state["session"], Path(pair).name, state["left"], state["right"], choice)
-        state["voted"] = voted + [pair]
-        state["current"] = None
-        return (*next_pair(state), votes.tally_markdown())
-
-    def vote_left(state: dict | None):
-        return vote("left", state)
-
-    def vote_right(state: dict | None):
-        return vote("right", state)
-
+    study = UserStudy([str(p) for p in example_paths], names, votes, handlers.study_mesh)
     with gr.Blocks(title="aonet: attention Occupancy Networks", analytics_enabled=False,
                    delete_cache=(max(1, cache_max_age_s // 10), cache_max_age_s)) as demo:
         gr.Markdown("## aonet — single-image 3D reconstruction (attention-based Occupancy Networks)\n"
                     "Upload a photo of one object (ideally on a plain background) or pick an example.")
         with gr.Tab("Reconstruct"):
-            with gr.Row():
-                with gr.Column(scale=1):
-                    # a File, not an Image, input: every upload reaches aonet.images unmodified, so broken files get
-                    # aonet's per-file message instead of a Pillow traceback inside Gradio's preprocessing
-                    image = gr.File(label="Photo (PNG, JPEG, WebP, TIFF, GIF, BMP)", file_types=["image"],
-                                    type="filepath", height=90)
-                    preview = gr.Image(label="Upload", interactive=False, height=220)
-                    category = gr.Dropdown(category_choices, value="auto", label="Category (router when auto)",
-                                           visible=len(category_choices) > 1)
-                    button = gr.Button("Reconstruct", variant="primary")
-                    if example_paths:
-                        gr.Examples([[str(p)] for p in example_paths], inputs=[image], label="Examples")
-                    framed = gr.Image(label="What the model sees (framed)", interactive=False, height=200)
-                    overlay = gr.Image(label="Attention received per position", interactive=False, height=200)
-                with gr.Column(scale=2):
-                    with gr.Row():
-                        view_a = gr.Model3D(label=label_a, height=380, clear_color=(1, 1, 1, 1))
-                        view_b = gr.Model3D(label=label_b or "", height=380, clear_color=(1, 1, 1, 1),
-                                            visible=compare is not None)
-                    with gr.Row():
-                        file_a = gr.File(label=f"Download ({label_a})")
-                        file_b = gr.File(label=f"Download ({label_b})", visible=compare is not None)
-                    details = gr.Markdown()
-            image.change(show_upload, inputs=[image], outputs=[preview], api_name="preview")
-            button.click(reconstruct, inputs=[image, category],
-                         outputs=[view_a, file_a, view_b, file_b, framed, overlay, details], api_name="reconstruct",
-                         concurrency_limit=concurrency, concurrency_id="reconstruct")
+            view_a = _reconstruct_tab(gr, handlers, example_paths, concurrency)
         with gr.Tab("User study"):
-            gr.Markdown(f"### {QUESTION}\nLeft and right are shuffled for every pair; one vote per pair.")
-            state = gr.State({})
-            with gr.Row():
-                study_image = gr.Image(label="Image", interactive=False, height=260)
-                left = gr.Model3D(label="Left", height=320, clear_color=(1, 1, 1, 1))
-                right = gr.Model3D(label="Right", height=320, clear_color=(1, 1, 1, 1))
-            status = gr.Markdown("Press **Next pair** to start.")
-            with gr.Row():
-                next_button = gr.Button("Next pair")
-                left_button = gr.Button("Left is more accurate", variant="primary")
-                right_button = gr.Button("Right is more accurate", variant="primary")
-            tally = gr.Markdown(votes.tally_markdown())
-            pair_outputs = [study_image, left, right, status, state]
-            next_button.click(next_pair, inputs=[state], outputs=pair_outputs, api_name="next_pair",
-                              concurrency_id="reconstruct")
-            for btn, fn in ((left_button, vote_left), (right_button, vote_right)):
-                btn.click(fn, inputs=[state], outputs=[*pair_outputs, tally], concurrency_id="reconstruct",
-                          api_name=fn.__name__)
+            _study_tab(gr, study)
     move = getattr(view_a, "move_resource_to_block_cache", None)  # Gradio's own copy step, done here so that the
     if move is not None:                                            # work folder's copy can be deleted at once
         results.publish = lambda path: Path(move(str(path)) or path)
     demo.queue(default_concurrency_limit=concurrency, max_size=64)
     return demo
+
+
+def _reconstruct_tab(gr: Any, handlers: Reconstructions, example_paths: list[Path], concurrency: int) -> Any:
+    """The "Reconstruct" tab's components and callbacks; returns the main 3D viewer."""
+    rec, compare = handlers.reconstructor, handlers.compare
+    label_a, label_b = handlers.labels
+    category_choices = ["auto"] + [f"{rec.category_name(s)} ({s})" for s in rec.categories]
+    with gr.Row():
+        with gr.Column(scale=1):
+            # a File, not an Image, input: every upload reaches aonet.images unmodified, so broken files get
+            # aonet's per-file message instead of a Pillow traceback inside Gradio's preprocessing
+            image = gr.File(label="Photo (PNG, JPEG, WebP, TIFF, GIF, BMP)", file_types=["image"],
+                            type="filepath", height=90)
+            preview = gr.Image(label="Upload", interactive=False, height=220)
+            category = gr.Dropdown(category_choices, value="auto", label="Category (router when auto)",
+                                   visible=len(category_choices) > 1)
+            button = gr.Button("Reconstruct", variant="primary")
+            if example_paths:
+                gr.Examples([[str(p)] for p in example_paths], inputs=[image], label="Examples")
+            framed = gr.Image(label="What the model sees (framed)", interactive=False, height=200)
+            overlay = gr.Image(label="Attention received per position", interactive=False, height=200)
+        with gr.Column(scale=2):
+            with gr.Row():
+                view_a = gr.Model3D(label=label_a, height=380, clear_color=(1, 1, 1, 1))
+                view_b = gr.Model3D(label=label_b or "", height=380, clear_color=(1, 1, 1, 1),
+                                    visible=compare is not None)
+            with gr.Row():
+                file_a = gr.File(label=f"Download ({label_a})")
+                file_b = gr.File(label=f"Download ({label_b})", visible=compare is not None)
+            details = gr.Markdown()
+    image.change(_page_errors(handlers.show_upload), inputs=[image], outputs=[preview], api_name="preview")
+    button.click(_page_errors(handlers.reconstruct), inputs=[image, category],
+                 outputs=[view_a, file_a, view_b, file_b, framed, overlay, details], api_name="reconstruct",
+                 concurrency_limit=concurrency, concurrency_id="reconstruct")
+    return view_a
+
+
+def _study_tab(gr: Any, study: UserStudy) -> None:
+    """The "User study" tab's components and callbacks."""
+    gr.Markdown(f"### {QUESTION}\nLeft and right are shuffled for every pair; one vote per pair.")
+    state = gr.State({})
+    with gr.Row():
+        study_image = gr.Image(label="Image", interactive=False, height=260)
+        left = gr.Model3D(label="Left", height=320, clear_color=(1, 1, 1, 1))
+        right = gr.Model3D(label="Right", height=320, clear_color=(1, 1, 1, 1))
+    status = gr.Markdown("Press **Next pair** to start.")
+    with gr.Row():
+        next_button = gr.Button("Next pair")
+        left_button = gr.Button("Left is more accurate", variant="primary")
+        right_button = gr.Button("Right is more accurate", variant="primary")
+    tally = gr.Markdown(study.votes.tally_markdown())
+    pair_outputs = [study_image, left, right, status, state]
+    next_button.click(_page_errors(study.next_pair), inputs=[state], outputs=pair_outputs, api_name="next_pair",
+                      concurrency_id="reconstruct")
+    for btn, fn in ((left_button, study.vote_left), (right_button, study.vote_right)):
+        btn.click(_page_errors(fn), inputs=[state], outputs=[*pair_outputs, tally], concurrency_id="reconstruct",
+                  api_name=fn.__name__)
 
 
 def close_demo(demo: Any) -> None:

@@ -14,7 +14,18 @@ from PIL import Image
 
 import aonet
 from aonet.config import get_config
-from aonet.demo import VoteBook, attention_overlay, build_demo, heat_overlay, launch
+from aonet.demo import (
+    Reconstructions,
+    ResultFiles,
+    UserStudy,
+    VoteBook,
+    attention_overlay,
+    build_demo,
+    demo_labels,
+    heat_overlay,
+    launch,
+)
+from aonet.errors import AonetError
 from aonet.reconstruct import Reconstructor
 
 FAST = {"resolution0": 8, "upsampling_steps": 1}
@@ -158,6 +169,75 @@ def test_vote_book(tmp_path):
     book.append("s2", "a.png", "A", "B", "B")
     assert book.tally() == {"A": 2, "B": 1}
     assert "| A | 2 | 67% |" in book.tally_markdown()
+
+
+def test_user_study_state_machine_without_a_server(tmp_path):
+    """The study's state machine alone: one vote per pair and session, the vote recorded for the side's model,
+    pairs and sides reproducible from the session id, both sides shown about equally often, each mesh made once."""
+    made = []
+
+    def mesh(label, image):
+        made.append((label, image))
+        return f"{label}:{image}"
+
+    votes = VoteBook(tmp_path / "votes.csv")
+    study = UserStudy(["a.png", "b.png"], ("A", "B"), votes, mesh)
+    with pytest.raises(AonetError, match="No pair to vote on"):
+        study.vote_left({})
+    image, left, right, status, s1 = study.next_pair(None)
+    assert "Pair 1 of 2" in status and image == s1["current"] in ("a.png", "b.png")
+    assert {s1["left"], s1["right"]} == {"A", "B"} and (left, right) == (f"{s1['left']}:{image}", f"{s1['right']}:{image}")
+    assert study.next_pair({"session": s1["session"]})[:4] == (image, left, right, status)  # same session: same draw
+    with pytest.raises(AonetError, match="vote must be"):
+        study.vote("up", s1)
+    *shown, status, s2, tally = study.vote_left(s1)
+    assert "Pair 2 of 2" in status and "1 vote(s)" in tally and s2["voted"] == [image] and s2["current"] != image
+    assert s1["current"] == image and "voted" not in s1  # the caller's state is not changed
+    with pytest.raises(AonetError, match="already voted"):
+        study.vote_right(dict(s2, current=image))
+    *_, status, s3, tally = study.vote_right(s2)
+    assert "all 2 pairs" in status and s3["current"] is None and "2 vote(s)" in tally
+    assert study.next_pair(s3)[:3] == (None, None, None)
+    rows = list(csv.DictReader(open(tmp_path / "votes.csv")))
+    assert [(r["pair"], r["choice"]) for r in rows] == [(image, s1["left"]), (s2["current"], s2["right"])]
+    assert len({r["session"] for r in rows}) == 1
+    assert sorted(made) == sorted({(label, p) for label in "AB" for p in ("a.png", "b.png")})  # made once each
+    lefts = [study.next_pair({"session": f"s{i}"})[4]["left"] for i in range(400)]
+    assert 150 < lefts.count("A") < 250  # shuffled: binomial(400, 1/2) is in (150, 250) but for p ~ 1e-6
+    assert len(made) == 4  # every later session reused the cached meshes
+    one = UserStudy(["a.png"], demo_labels(("only", None), None), votes, mesh)
+    assert one.labels == ("only", None) and "needs two models" in one.next_pair({})[3]
+    assert demo_labels(("x", "x"), object()) == ("A: x", "B: x") and demo_labels((None, None), object()) == (
+        "model A", "model B")
+
+
+def test_reconstruct_handler_without_a_server(runs, tmp_path):
+    """`Reconstructions` alone: the seven outputs of a request, user errors as AonetError naming the file, and a
+    failed request leaves no file behind."""
+    a = Reconstructor.from_run(runs["plain"], device="cpu", extract=FAST)
+    b = Reconstructor.from_run(runs["attn"], device="cpu", extract=FAST)
+    results = ResultFiles(tmp_path / "work", 4, own_folder=False)
+    handlers = Reconstructions(a, b, ("plain", "attn"), results, max_upload_mb=0.05)
+    with pytest.raises(AonetError, match="Upload an image"):
+        handlers.reconstruct(None)
+    (tmp_path / "broken.png").write_bytes(b"definitely not a png")
+    with pytest.raises(AonetError, match=r"broken\.png: not an image"):
+        handlers.reconstruct(str(tmp_path / "broken.png"))
+    with pytest.raises(AonetError, match=r"broken\.png: not an image"):
+        handlers.show_upload(str(tmp_path / "broken.png"))
+    with pytest.raises(AonetError, match="No such file"):
+        handlers.reconstruct(str(tmp_path / "missing.png"))
+    assert not list((tmp_path / "work").iterdir())
+    Image.fromarray(photo()).save(tmp_path / "chair.png")
+    view, download, view_b, download_b, framed, overlay, details = handlers.reconstruct(str(tmp_path / "chair.png"))
+    assert view.endswith(".glb") and download.endswith(".obj") and view_b.endswith(".glb")
+    assert np.asarray(Image.open(overlay)).shape[:2] == (64, 128) and "plain" in details and "attn" in details
+    assert handlers.show_upload(str(tmp_path / "chair.png")).shape == (120, 100, 4)
+    assert handlers.show_upload(None) is None
+    study_mesh = handlers.study_mesh("attn", str(tmp_path / "chair.png"))
+    assert len(trimesh.load(study_mesh, force="mesh").faces) > 0
+    results.close()
+    assert not [p for p in (tmp_path / "work").rglob("*") if p.is_file()]
 
 
 BROWSER_JS = r"""
