@@ -27,13 +27,9 @@ SPLIT = "train"  # the split with the most shapes in the small fixture
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
+def data(synthetic_data) -> Path:
     """2 categories x 5 synthetic shapes (one 32 px view, 4k occupancy / 4k surface points)."""
-    from aonet.data import build_synthetic
-
-    root = tmp_path_factory.mktemp("eval_data")
-    build_synthetic(root, ["chair", "lamp"], 5, n_views=1, img_size=32, n_points=4000, n_surface=4000, progress=False)
-    return root
+    return synthetic_data(["chair", "lamp"], 5, n_views=1, img_size=32, n_points=4000, n_surface=4000)
 
 
 def shapes_of(data: Path) -> list[tuple[str, str]]:

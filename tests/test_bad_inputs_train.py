@@ -24,13 +24,9 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory) -> Path:
+def data(synthetic_data) -> Path:
     """1 category x 4 synthetic shapes, 2 views of 64 px, 2k points."""
-    from aonet.data import build_synthetic
-
-    root = tmp_path_factory.mktemp("bad_train_data")
-    build_synthetic(root, ["chair"], 4, n_views=2, img_size=64, n_points=2000, n_surface=1000, progress=False)
-    return root
+    return synthetic_data(["chair"], 4, n_views=2, img_size=64, n_points=2000, n_surface=1000)
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,6 @@ from aonet.config import get_config
 from aonet.convert import convert_onet
 from aonet.errors import AonetError
 
-torch.set_num_threads(2)
-
 
 def test_save_load_bit_identical(tmp_path):
     torch.manual_seed(0)

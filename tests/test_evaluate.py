@@ -15,18 +15,14 @@ import trimesh
 
 from aonet.evaluate import evaluate, format_table, read_rows, summarize
 
-torch.set_num_threads(2)
 METRICS = ("iou", "chamfer_l1", "chamfer_l1_x10", "normal_consistency", "fscore")
 
 
 @pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    """2 categories x 5 synthetic shapes, 2 views of 64 px, 20k occupancy / 20k surface points."""
-    from aonet.data import build_synthetic
-
-    root = tmp_path_factory.mktemp("tiny_data")
-    build_synthetic(root, ["chair", "lamp"], 5, n_views=2, img_size=64, n_points=20_000, n_surface=20_000, progress=False)
-    return root
+def tiny_data(synthetic_data) -> Path:
+    """2 categories x 5 synthetic shapes, 2 views of 64 px, 20k occupancy / 20k surface points (this module's own
+    set, in place of conftest's `tiny_data`)."""
+    return synthetic_data(["chair", "lamp"], 5, n_views=2, img_size=64, n_points=20_000, n_surface=20_000)
 
 
 @pytest.fixture(scope="module")

@@ -4,20 +4,10 @@ ensemble manifest are written, and a finished experiment is resumed without retr
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    from aonet.data import build_synthetic
-
-    root = tmp_path_factory.mktemp("exp_data")
-    build_synthetic(root, ["chair", "table"], 4, n_views=4, img_size=64, n_points=5000, n_surface=2000, progress=False)
-    return root
 
 
 def test_grid_selects_on_validation_writes_tables_and_resumes(tiny_data, tmp_path, monkeypatch):

@@ -12,7 +12,6 @@ import trimesh
 
 from aonet.extract import ModelField, extract_mesh, marching_cubes, mise, probability_to_logit
 
-torch.set_num_threads(2)
 LEVEL = probability_to_logit(0.2)
 H = 1.1 / 128  # finest cell of MISE 32/2 in the 1.1 box
 BIG = 1 << 17  # chunk for analytic fields: fewer, larger calls (the default suits the decoder's cache)

@@ -20,7 +20,6 @@ from aonet.data import ShapeNetDataset, build_dataset
 from aonet.data.splits import format_split_list, read_split_list
 from aonet.errors import AonetError
 
-torch.set_num_threads(2)
 SPLITS = ("train", "val", "test")
 
 

@@ -10,8 +10,6 @@ from torch import nn
 from aonet.config import ModelConfig, get_config
 from aonet.models import ConditionalNorm, OccupancyDecoder, ResNetEncoder, SelfAttention2d, build_model
 
-torch.set_num_threads(2)
-
 
 def n_params(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())

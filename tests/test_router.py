@@ -15,13 +15,9 @@ from aonet.router import Router, RouterConfig, load_router, save_router, train_r
 
 
 @pytest.fixture(scope="module")
-def data_root(tmp_path_factory):
-    from aonet.data import build_synthetic
-
-    root = tmp_path_factory.mktemp("syn")
-    build_synthetic(root, ["chair", "airplane"], shapes_per_category=5, n_views=2, img_size=64, n_points=500,
-                    n_surface=500, supersample=1, progress=False)
-    return root
+def data_root(synthetic_data):
+    return synthetic_data(["chair", "airplane"], 5, n_views=2, img_size=64, n_points=500, n_surface=500,
+                          supersample=1)
 
 
 def test_save_load_roundtrip(tmp_path):

@@ -33,16 +33,6 @@ from aonet.training import (
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="session")
-def tiny_data(tmp_path_factory) -> Path:
-    """2 categories x 4 synthetic shapes (2 train / 1 val / 1 test each), 4 views of 64 px, 5k points."""
-    from aonet.data import build_synthetic
-
-    root = tmp_path_factory.mktemp("tiny_data")
-    build_synthetic(root, ["chair", "table"], 4, n_views=4, img_size=64, n_points=5000, n_surface=2000, progress=False)
-    return root
-
-
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
