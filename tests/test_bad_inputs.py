@@ -40,7 +40,7 @@ def photo(colour=(200, 30, 30)) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory, synthetic_data) -> dict[str, Path]:
+def world(tmp_path_factory) -> dict[str, Path]:
     """A tiny run, a 2-shape dataset, good images, a mesh folder and earlier good outputs of reconstruct."""
     root = tmp_path_factory.mktemp("corpus")
     torch.manual_seed(0)
@@ -48,7 +48,10 @@ def world(tmp_path_factory, synthetic_data) -> dict[str, Path]:
     with torch.no_grad():
         model.decoder.fc_out.bias.fill_(-0.5)  # a non-empty mesh at FAST resolution
     aonet.save_model(model, root / "run", config=get_config("tiny"))
-    data = synthetic_data(["chair"], 2, n_views=1, img_size=32, n_points=1000, n_surface=500)
+    from aonet.data import build_synthetic
+
+    build_synthetic(root / "data", ["chair"], 2, n_views=1, img_size=32, n_points=1000, n_surface=500,
+                    progress=False)
     images = root / "images"
     images.mkdir()
     for name, colour in (("a", (200, 30, 30)), ("b", (30, 30, 200)), ("c", (30, 160, 30))):
@@ -62,7 +65,7 @@ def world(tmp_path_factory, synthetic_data) -> dict[str, Path]:
     (root / "a_file").write_text("not a folder\n")
     code = run_cli_plain(["reconstruct", images / "a.png", "-o", root / "earlier", "--run", root / "run", *FAST])
     assert code == 0 and (root / "earlier" / "a.obj").is_file()
-    return {"root": root, "run": root / "run", "data": data, "images": images, "meshes": root / "meshes",
+    return {"root": root, "run": root / "run", "data": root / "data", "images": images, "meshes": root / "meshes",
             "file": root / "a_file", "earlier": root / "earlier"}
 
 
