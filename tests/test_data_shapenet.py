@@ -1,4 +1,5 @@
-"""ShapeNetDataset and load_sample_dir over what the builder writes (ONet's layout, REFERENCE §5)."""
+"""ShapeNetDataset and load_sample_dir over what the builder writes: ONet's preprocessed ShapeNet layout (Mescheder
+et al., CVPR 2019; the im2mesh code's `data/fields.py` readers of points.npz, pointcloud.npz and img_choy2016)."""
 
 import shutil
 from pathlib import Path
