@@ -1,7 +1,9 @@
 """Gradio demo: photo -> mesh in a 3D viewer, "no attention vs attention" side by side, the router's choice,
 per-stage timing, an attention-map overlay, and the paper's pairwise user study with votes appended to a CSV.
 
-`build_demo(reconstructor, compare=None, ...)` returns a `gr.Blocks`; models are loaded by the caller, once.
+`build_demo(reconstructor, compare=None, ...)` returns a `gr.Blocks`; models are loaded by the caller, once. The
+page only lays out components and wires them to plain objects that work without Gradio: `Reconstructions` (photo ->
+meshes, framed input, attention overlay, details) and `UserStudy` (the per-session pairs and votes).
 Nothing heavy happens at import (gradio is imported inside the functions). Requests go through Gradio's queue
 with a bounded concurrency; errors are shown in the page (and raised to API clients) and the app keeps serving.
 Disk use is bounded: each result's files are handed to Gradio's cache and only the newest `keep_results` are kept
