@@ -26,6 +26,9 @@ class ModelConfig:
 
     c_dim: int = 256
     """Size of the image code c produced by the encoder."""
+    decoder: str = "onet"
+    """Name of the decoder builder in `aonet.models.DECODERS`; "onet" = ONet's conditional ResNet decoder
+    (`DecoderCBatchNorm`), configured by hidden_size, n_blocks and decoder_norm."""
     hidden_size: int = 256
     """Width of the decoder's ResNet blocks."""
     n_blocks: int = 5

@@ -198,6 +198,8 @@ def onet_incompatibility(config) -> str | None:
     ONet's image OccupancyNetwork is a plain ResNet-18 (`Resnet18`, use_linear=True) and `DecoderCBatchNorm`
     (5 blocks, batch-norm CBN, z_dim 0); c_dim and the decoder width are ONet config settings.
     """
+    if config.decoder != "onet":
+        return f"its decoder is {config.decoder!r}; ONet's image model has DecoderCBatchNorm ('onet')"
     if config.attention_layers:
         layers = ", ".join(str(i) for i in config.attention_layers)
         return f"it has self-attention after ResNet layer(s) {layers}, which ONet's ResNet-18 encoder cannot hold"

@@ -21,6 +21,7 @@ import trimesh
 
 from aonet.device import fast_bf16
 from aonet.errors import AonetError
+from aonet.models.folded import FoldedDecoder, can_fold
 
 Field = Callable[[torch.Tensor], torch.Tensor]
 """(N, 3) float32 points in the box -> (N,) occupancy logits (any float dtype, same device)."""
@@ -72,7 +73,7 @@ class ModelField:
             False).
         margin_factor: see `check_bf16`.
         compile: run the main decoding path (bf16 if `bf16`, else fp32) through torch.compile (see
-            `aonet.models.decoder.FoldedDecoder`; opt-in: ~10 s on the first call, needs a C++ compiler).
+            `aonet.models.folded.FoldedDecoder`; opt-in: the first call compiles, which needs a C++ compiler).
 
     Attributes:
         level: logit of the surface (None: no check). points_rechecked: points recomputed in fp32 so far.
@@ -98,14 +99,14 @@ class ModelField:
         self.margin: float | None = None
         self.points_checked = 0
         self.points_rechecked = 0
-        # An eval-mode CBN decoder specialised to this code (aonet.models.decoder.FoldedDecoder): same logits,
+        # An eval-mode CBN decoder specialised to this code (aonet.models.folded.FoldedDecoder): same logits,
         # fewer passes. Other models go through model.decode (under autocast for bf16).
         self._folded: dict[bool, Any] = {}
         decoder = getattr(model, "decoder", None)
-        if hasattr(decoder, "fold") and not decoder.training and getattr(decoder.norm, "bn", None) is not None:
-            self._folded[False] = decoder.fold(self.code, compile=compile and not bf16)
+        if can_fold(decoder):
+            self._folded[False] = FoldedDecoder(decoder, self.code, compile=compile and not bf16)
             if bf16:
-                self._folded[True] = decoder.fold(self.code, dtype=torch.bfloat16, compile=compile)
+                self._folded[True] = FoldedDecoder(decoder, self.code, dtype=torch.bfloat16, compile=compile)
 
     def _decode(self, points: torch.Tensor, bf16: bool) -> torch.Tensor:
         n = len(points)

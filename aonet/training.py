@@ -624,6 +624,7 @@ def train(
 def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *, progress, sync_bn,
            channels_last, tensorboard, n_render, on_step) -> Path:
     from aonet.models import build_model
+    from aonet.models.fused import set_fused
 
     tc = cfg.train
     distributed = world > 1
@@ -641,6 +642,7 @@ def _train(cfg, run_dir, ckpt, device, rank, world, is_main, train_ds, val_ds, *
     np.random.seed(tc.seed % 2**32)
     torch.manual_seed(tc.seed)
     model = build_model(cfg.model).to(device)
+    set_fused(model, not (distributed and sync_bn))  # the fused CBN+ReLU node takes per-process statistics
     optimizer = torch.optim.Adam(model.parameters(), lr=tc.lr, betas=tuple(tc.betas), weight_decay=tc.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=tc.amp == "fp16")
     state: dict[str, Any] = {"step": 0, "best": None, "best_step": None, "elapsed": 0.0}

@@ -2,7 +2,7 @@
 
 An untrained decoder gives an almost constant field (MISE would stop after the 33^3 coarse points), so the
 timed fields have a real surface and pay the full decoder cost for every point MISE asks for:
-  sphere+aonet     aonet's path (ModelField -> `decoder.fold(c)`: CBN folded into per-code scale/shift and
+  sphere+aonet     aonet's path (ModelField -> `FoldedDecoder(decoder, c)`: CBN folded into per-code scale/shift and
                    fc_0, biases carried forward, residual add fused into the matmul) runs on every query point,
                    but the values returned are the analytic sphere's of the tests, so MISE evaluates exactly
                    ONet's 163,261 points;
@@ -29,6 +29,7 @@ import torch
 from aonet.extract import ModelField, extract_mesh, probability_to_logit
 from aonet.metrics import inside_mesh, iou
 from aonet.models import build_model
+from aonet.models.folded import FoldedDecoder
 
 LEVEL = probability_to_logit(0.2)
 
@@ -75,7 +76,7 @@ def main() -> None:
     print("\ndecoder on 100k points (s, median):")
     print("| chunk | model.decode fp32 | model.decode bf16 autocast | folded fp32 | folded bf16 |")
     print("|---:|---:|---:|---:|---:|")
-    folded32, folded16 = model.decoder.fold(code), model.decoder.fold(code, dtype=torch.bfloat16)
+    folded32, folded16 = FoldedDecoder(model.decoder, code), FoldedDecoder(model.decoder, code, dtype=torch.bfloat16)
 
     def unfolded(bf16: bool):
         def field(p):

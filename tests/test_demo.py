@@ -129,7 +129,7 @@ def test_user_study_one_vote_per_pair(server):
 def test_compile_warms_up_before_serving(runs, tmp_path, monkeypatch):
     """With ExtractOptions(compile=True) the app reconstructs one example while it is built (so the first visitor
     does not wait for the compiler); here torch.compile is unusable, so the warm-up must fall back quietly."""
-    from aonet.models import decoder as D
+    from aonet.models import folded as D
 
     monkeypatch.setattr(D, "_COMPILED", {"failed": "test: no compiler"})
     Image.fromarray(photo()).save(tmp_path / "example.png")

@@ -367,7 +367,7 @@ def test_compile_option_reaches_the_main_decoding_path(bf16, monkeypatch):
     """ExtractOptions(compile=True) compiles the path that decodes every point (bf16 when on), not the fp32
     re-check; with torch.compile unusable the mesh is the eager one."""
     from aonet.extract import ExtractOptions
-    from aonet.models import decoder as D
+    from aonet.models import folded as D
 
     monkeypatch.setattr(D, "_COMPILED", {"failed": "test: no compiler"})
     model = _DecoderOnly()

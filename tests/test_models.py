@@ -9,6 +9,7 @@ from torch import nn
 
 from aonet.config import ModelConfig, get_config
 from aonet.models import ConditionalNorm, OccupancyDecoder, ResNetEncoder, SelfAttention2d, build_model
+from aonet.models.folded import FoldedDecoder
 
 torch.set_num_threads(2)
 
@@ -142,7 +143,7 @@ def test_fused_train_cbn_relu_equals_textbook_in_float64():
     """The training path's one-node CBN + ReLU: same output, gradients and running statistics as the op-by-op
     form (float64, so any formula error shows above rounding)."""
     torch.manual_seed(0)
-    fused = ConditionalNorm(8, 16).double().train()
+    fused = ConditionalNorm(8, 16, fused=True).double().train()
     nn.init.normal_(fused.gamma.weight)
     nn.init.normal_(fused.beta.weight)
     reference = copy.deepcopy(fused)
@@ -152,6 +153,7 @@ def test_fused_train_cbn_relu_equals_textbook_in_float64():
     weight = torch.randn(3, 40, 16, dtype=torch.float64)  # a non-uniform upstream gradient
     for _ in range(2):  # twice: running statistics accumulate
         y, y_ref = fused(x, c, relu=True), _textbook_cbn_relu(reference, x_ref, c)
+        assert type(y.grad_fn).__name__ == "_CBNReLUBackward"  # the fused node really ran
         assert (y == 0).any() and (y > 0).any()
         torch.testing.assert_close(y, y_ref, atol=1e-12, rtol=1e-12)
         (y * weight).sum().backward()
@@ -166,7 +168,7 @@ def test_fused_train_cbn_relu_equals_textbook_in_float64():
 def test_fused_train_cbn_relu_under_bf16_autocast_is_as_accurate_as_textbook():
     """Under bf16 autocast the fused node is no less accurate than the op-by-op form, both against float32."""
     torch.manual_seed(0)
-    norm = ConditionalNorm(8, 64).train()
+    norm = ConditionalNorm(8, 64, fused=True).train()
     nn.init.normal_(norm.gamma.weight, std=0.3)
     nn.init.normal_(norm.beta.weight, std=0.3)
     x = (torch.randn(4, 512, 64) * 3 + 2).bfloat16()  # the same bf16 input for all three
@@ -272,14 +274,14 @@ def test_folded_decoder_matches_eval_decoder():
     c, points = torch.randn(1, 16), torch.rand(1000, 3) * 1.1 - 0.55
     with torch.no_grad():
         ref = dec(points[None], c)[0]
-    torch.testing.assert_close(dec.fold(c)(points), ref, atol=1e-5, rtol=1e-5)
-    bf16 = dec.fold(c, dtype=torch.bfloat16)(points)
+    torch.testing.assert_close(FoldedDecoder(dec, c)(points), ref, atol=1e-5, rtol=1e-5)
+    bf16 = FoldedDecoder(dec, c, dtype=torch.bfloat16)(points)
     assert bf16.dtype == torch.float32 and (bf16 - ref).abs().max() < 0.05 * ref.abs().max()
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 def test_relu_bits_equals_relu(dtype):
-    from aonet.models.decoder import _relu_bits_
+    from aonet.models.folded import _relu_bits_
 
     special = torch.tensor([0.0, -0.0, 1e-40, -1e-40, float("inf"), -float("inf"), 3.5, -3.5], dtype=dtype)
     x = torch.cat([special, torch.randn(10_000).to(dtype)])
@@ -289,9 +291,9 @@ def test_relu_bits_equals_relu(dtype):
 
 def test_fold_refuses_train_mode_and_adain():
     with pytest.raises(ValueError, match="eval mode"):
-        OccupancyDecoder(c_dim=8, hidden_size=8).train().fold(torch.randn(8))
+        FoldedDecoder(OccupancyDecoder(c_dim=8, hidden_size=8).train(), torch.randn(8))
     with pytest.raises(ValueError, match="AdaIN"):
-        OccupancyDecoder(c_dim=8, hidden_size=8, norm="adain").eval().fold(torch.randn(8))
+        FoldedDecoder(OccupancyDecoder(c_dim=8, hidden_size=8, norm="adain").eval(), torch.randn(8))
 
 
 @pytest.mark.parametrize("preset", ["tiny", "tiny+attn34"])
@@ -303,7 +305,7 @@ def test_parameter_counts_cover_every_parameter(preset):
 
 
 def test_folded_compile_falls_back_to_eager_with_a_warning(monkeypatch, caplog):
-    from aonet.models import decoder as D
+    from aonet.models import folded as D
 
     calls = []
 
@@ -320,9 +322,9 @@ def test_folded_compile_falls_back_to_eager_with_a_warning(monkeypatch, caplog):
     dec = _randomised_eval_decoder(c_dim=16, hidden_size=32, n_blocks=2)
     c, points = torch.randn(1, 16), torch.rand(500, 3) - 0.5
     for dtype in (torch.float32, torch.bfloat16):
-        with caplog.at_level("WARNING", logger="aonet.models.decoder"):
-            out = dec.fold(c, dtype, compile=True)(points)
-        assert torch.equal(out, dec.fold(c, dtype)(points))
+        with caplog.at_level("WARNING", logger="aonet.models.folded"):
+            out = FoldedDecoder(dec, c, dtype, compile=True)(points)
+        assert torch.equal(out, FoldedDecoder(dec, c, dtype)(points))
     assert len(calls) == 1 and calls[0] == {"dynamic": True}  # tried once per process, then eager for good
     assert sum("no C++ compiler" in r.getMessage() for r in caplog.records) == 1
 
@@ -330,14 +332,162 @@ def test_folded_compile_falls_back_to_eager_with_a_warning(monkeypatch, caplog):
 @pytest.mark.slow
 def test_folded_compile_matches_eager():
     """Needs a working torch.compile (a C++ compiler on the CPU); ~10-20 s."""
-    from aonet.models import decoder as D
+    from aonet.models import folded as D
 
     D._COMPILED.clear()
     dec = _randomised_eval_decoder(c_dim=16, hidden_size=32, n_blocks=2)
     c, points = torch.randn(1, 16), torch.rand(3000, 3) - 0.5
     for dtype, tol in ((torch.bfloat16, 0.05), (torch.float32, 1e-4)):
-        ref = dec.fold(c, dtype)(points)
+        ref = FoldedDecoder(dec, c, dtype)(points)
         for n in (3000, 1234):  # dynamic shapes: one compilation serves every chunk size
-            out = dec.fold(c, dtype, compile=True)(points[:n])
+            out = FoldedDecoder(dec, c, dtype, compile=True)(points[:n])
             assert "failed" not in D._COMPILED, D._COMPILED.get("failed")
             assert (out - ref[:n]).abs().max() <= tol * ref.abs().max()
+
+
+# ------------------------------------------------------------------------------------- fused flag, registry
+
+
+def _textbook_decoder(dec: OccupancyDecoder, points: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """ONet's decoder op by op (each CBN + ReLU through `_textbook_cbn_relu`), with `dec`'s modules."""
+    net = dec.fc_p(points)
+    for block in dec.blocks:
+        h = block.fc_0(_textbook_cbn_relu(block.norm_0, net, c))
+        net = net + block.fc_1(_textbook_cbn_relu(block.norm_1, h, c))
+    return dec.fc_out(_textbook_cbn_relu(dec.norm, net, c)).squeeze(-1)
+
+
+def _train_steps(dec: nn.Module, forward, steps: int = 2) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
+    """`steps` SGD steps of a BCE loss on a seeded batch -> (losses, state dict after the steps). (SGD, not Adam:
+    biases that feed a BatchNorm have a zero gradient in exact arithmetic, and Adam would scale its rounding up
+    to the learning rate.)"""
+    generator = torch.Generator().manual_seed(1)
+    points = torch.rand(3, 200, 3, generator=generator) * 1.1 - 0.55
+    c = torch.randn(3, 16, generator=generator)
+    target = (points.norm(dim=-1) < 0.35).float()
+    optimizer = torch.optim.SGD(dec.parameters(), lr=0.1)
+    losses = []
+    for _ in range(steps):
+        optimizer.zero_grad()
+        loss = F.binary_cross_entropy_with_logits(forward(dec, points, c), target)
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.detach())
+    return losses, {k: v.clone() for k, v in dec.state_dict().items()}
+
+
+def test_fused_flag_off_is_the_plain_autograd_path_and_on_agrees_within_rounding():
+    """Flag off: the decoder's training steps are bit for bit the op-by-op autograd form. Flag on (the fused
+    CBN+ReLU node): the same steps up to float32 rounding. The flag, not the BatchNorm's type, decides."""
+    torch.manual_seed(0)
+    base = OccupancyDecoder(c_dim=16, hidden_size=32, n_blocks=2).train()
+    assert not any(m.fused for m in base.modules() if isinstance(m, ConditionalNorm))  # off unless asked for
+    fused = copy.deepcopy(base)
+    from aonet.models.fused import set_fused
+
+    assert set_fused(fused, True) == 2 * 2 + 1 and all(m.fused for m in fused.modules() if isinstance(m, ConditionalNorm))
+    ref_losses, ref_state = _train_steps(copy.deepcopy(base), _textbook_decoder)
+    plain_losses, plain_state = _train_steps(copy.deepcopy(base), lambda d, p, c: d(p, c))
+    fused_losses, fused_state = _train_steps(fused, lambda d, p, c: d(p, c))
+    assert all(torch.equal(a, b) for a, b in zip(plain_losses, ref_losses, strict=True))
+    assert all(torch.equal(plain_state[k], ref_state[k]) for k in ref_state)
+    for k in ref_state:  # parameters, running statistics and num_batches_tracked
+        torch.testing.assert_close(fused_state[k], ref_state[k], atol=1e-5, rtol=1e-5, msg=k)
+    torch.testing.assert_close(torch.stack(fused_losses), torch.stack(ref_losses), atol=1e-6, rtol=1e-6)
+    # eval mode ignores the flag: identical logits
+    points, c = torch.rand(2, 50, 3) - 0.5, torch.randn(2, 16)
+    with torch.no_grad():
+        on = fused.eval()(points, c)
+        set_fused(fused, False)
+        assert torch.equal(on, fused(points, c))
+
+
+def test_fused_flag_refuses_a_replaced_batchnorm_and_adain():
+    """A BatchNorm swapped in afterwards (as DDP's cross-rank one) is refused with the flag on, not silently
+    computed per process; with the flag off the replacement runs."""
+
+    class OtherBatchNorm(nn.BatchNorm1d):  # a subclass, as a cross-rank BatchNorm would be
+        pass
+
+    norm = ConditionalNorm(8, 16, fused=True).train()
+    norm.bn = OtherBatchNorm(16, affine=False)
+    x, c = torch.randn(2, 30, 16), torch.randn(2, 8)
+    with pytest.raises(ValueError, match="set_fused"):
+        norm(x, c, relu=True)
+    norm.fused = False
+    assert norm(x, c, relu=True).shape == (2, 30, 16)
+    with pytest.raises(ValueError, match="needs norm='cbn'"):
+        ConditionalNorm(8, 16, norm="adain", fused=True)
+    from aonet.models.fused import set_fused
+
+    assert set_fused(OccupancyDecoder(c_dim=8, hidden_size=8, norm="adain"), True) == 0
+
+
+def test_reset_compile_cache_forgets_a_failed_compile(monkeypatch):
+    """After a failure the folded decoder stays eager without trying again; `reset_compile_cache` makes the
+    next compile=True call try torch.compile once more."""
+    from aonet.models import folded as D
+
+    calls = []
+
+    def counting_compile(fn, **kwargs):  # stands in for torch.compile: counts, then runs the plain function
+        calls.append(kwargs)
+        return fn
+
+    monkeypatch.setattr(D, "_COMPILED", {"failed": "test: no compiler"})
+    monkeypatch.setattr(torch, "compile", counting_compile)
+    dec = _randomised_eval_decoder(c_dim=16, hidden_size=32, n_blocks=2)
+    c, points = torch.randn(1, 16), torch.rand(300, 3) - 0.5
+    eager = FoldedDecoder(dec, c)(points)
+    assert torch.equal(FoldedDecoder(dec, c, compile=True)(points), eager) and calls == []
+    D.reset_compile_cache()
+    assert D._COMPILED == {}
+    out = FoldedDecoder(dec, c, compile=True)(points)
+    out_again = FoldedDecoder(dec, c, compile=True)(points)
+    assert len(calls) == 1 and "fn" in D._COMPILED  # compiled once, then cached
+    torch.testing.assert_close(out, eager, atol=1e-5, rtol=1e-5)
+    assert torch.equal(out, out_again)
+
+
+class _ToyDecoder(nn.Module):
+    """A registered decoder for the tests: logits = MLP([p, c]) (B, T, 3) x (B, c_dim) -> (B, T)."""
+
+    def __init__(self, c_dim: int, hidden: int):
+        super().__init__()
+        self.fc_in = nn.Linear(3 + c_dim, hidden)
+        self.fc_out = nn.Linear(hidden, 1)
+
+    def forward(self, points: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([points, c[:, None].expand(-1, points.shape[1], -1)], dim=-1)  # (B, T, 3 + c_dim)
+        return self.fc_out(torch.relu(self.fc_in(x))).squeeze(-1)
+
+
+def test_decoder_registry_builds_saves_and_loads_a_new_decoder(monkeypatch, tmp_path):
+    from aonet.checkpoint import load_model, save_model
+    from aonet.config import config_from_dict, config_to_dict
+    from aonet.convert import onet_incompatibility
+    from aonet.models import DECODERS
+
+    assert get_config("onet").model.decoder == "onet" and set(DECODERS) >= {"onet"}
+    monkeypatch.setitem(DECODERS, "toy", lambda cfg: _ToyDecoder(cfg.c_dim, cfg.hidden_size))
+    cfg = get_config("tiny")
+    cfg.model.decoder = "toy"
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    assert isinstance(model.decoder, _ToyDecoder)
+    rows = model.parameter_counts()
+    assert sum(n for _, n in rows) == n_params(model) and ("decoder.fc_in", n_params(model.decoder.fc_in)) in rows
+    save_model(model, tmp_path / "run")
+    loaded = load_model(tmp_path / "run")
+    assert isinstance(loaded.decoder, _ToyDecoder) and loaded.config.decoder == "toy"
+    images, points = torch.rand(2, 3, 64, 64), torch.rand(2, 40, 3) - 0.5
+    with torch.no_grad():
+        assert torch.equal(loaded(points, images), model(points, images))
+    assert "'toy'" in onet_incompatibility(model.config)  # not exportable to ONet
+    # a config saved before the field existed builds ONet's decoder; an unregistered name is refused
+    old = config_to_dict(get_config("tiny").model)
+    del old["decoder"]
+    assert config_from_dict(old).model.decoder == "onet"
+    assert isinstance(build_model(config_from_dict(old)).decoder, OccupancyDecoder)
+    with pytest.raises(ValueError, match=r"model.decoder = 'nope': no such decoder; registered: onet, toy"):
+        build_model(ModelConfig(decoder="nope"))

@@ -4,7 +4,7 @@ Input: (B, 3, H, W) RGB float in [0, 1]; ImageNet normalisation happens inside. 
 The backbone (fc removed) is stored as `features` with torchvision's ResNet module names and parameter shapes, so
 ONet and torchvision state dicts load under their own key names; with `width=64, blocks=(2, 2, 2, 2)` it is exactly
 torchvision's resnet18, built and initialised in the same order (same weights for the same seed). It is defined
-here rather than imported: importing torchvision costs ~1 s of every cold start (it pulls in torch._dynamo).
+here rather than imported: importing torchvision slows every cold start (it pulls in torch._dynamo).
 """
 
 from __future__ import annotations

@@ -2,10 +2,12 @@
 
 Frames: points are in the normalised object frame of ONet's data (bounding-box centre at the origin, longest
 side 1; queries live in the padded box [-0.55, 0.55]^3). Logits are log-odds of occupancy; ONet's surface is
-at probability tau = 0.2.
+at probability tau = 0.2. `build_model` builds one from a config; the decoder is picked by name from `DECODERS`.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -39,11 +41,12 @@ class OccupancyNetwork(nn.Module):
 
     Args:
         encoder: maps images (B, 3, H, W) in [0, 1] to codes (B, c_dim).
-        decoder: maps points (B, T, 3) and codes to logits (B, T).
+        decoder: maps points (B, T, 3) and codes (B, c_dim) to logits (B, T) (`OccupancyDecoder`, or any
+            decoder registered in `DECODERS`).
         config: the ModelConfig this network was built from (saved with the weights).
     """
 
-    def __init__(self, encoder: ResNetEncoder, decoder: OccupancyDecoder, config: ModelConfig | None = None):
+    def __init__(self, encoder: ResNetEncoder, decoder: nn.Module, config: ModelConfig | None = None):
         super().__init__()
         self.encoder, self.decoder = encoder, decoder
         self.config = config
@@ -64,33 +67,66 @@ class OccupancyNetwork(nn.Module):
 
     def parameter_counts(self) -> list[tuple[str, int]]:
         """(part, parameter count) for the encoder backbone, each attention block, the encoder fc and the
-        decoder's layers, in forward order (what `aonet info` prints)."""
+        decoder's layers (each child module; each item of a ModuleList), in forward order (what `aonet info`
+        prints)."""
 
         def count(module: nn.Module) -> int:
             return sum(p.numel() for p in module.parameters())
 
-        enc, dec = self.encoder, self.decoder
+        enc = self.encoder
         rows = [("encoder.features (ResNet)", count(enc.features))]
         rows += [(f"encoder.attention[{name}]", count(block)) for name, block in enc.attention.items()]
-        rows += [("encoder.fc", count(enc.fc)), ("decoder.fc_p", count(dec.fc_p))]
-        rows += [(f"decoder.blocks[{i}]", count(block)) for i, block in enumerate(dec.blocks)]
-        return rows + [("decoder.norm", count(dec.norm)), ("decoder.fc_out", count(dec.fc_out))]
+        rows.append(("encoder.fc", count(enc.fc)))
+        for name, child in self.decoder.named_children():
+            if isinstance(child, nn.ModuleList):
+                rows += [(f"decoder.{name}[{i}]", count(item)) for i, item in enumerate(child)]
+            else:
+                rows.append((f"decoder.{name}", count(child)))
+        return rows
+
+
+DecoderBuilder = Callable[[ModelConfig], nn.Module]
+"""Builds a decoder from a ModelConfig (reading the fields it needs, at least c_dim): a module whose forward maps
+points (B, T, 3) in the object frame and codes (B, c_dim) to occupancy logits (B, T)."""
+
+
+def _onet_decoder(cfg: ModelConfig) -> OccupancyDecoder:
+    """ONet's conditional ResNet decoder (`DecoderCBatchNorm`), with CBN or AdaIN as `cfg.decoder_norm`."""
+    return OccupancyDecoder(c_dim=cfg.c_dim, hidden_size=cfg.hidden_size, n_blocks=cfg.n_blocks, norm=cfg.decoder_norm)
+
+
+DECODERS: dict[str, DecoderBuilder] = {"onet": _onet_decoder}
+"""Decoder builders by name (`ModelConfig.decoder`). A new decoder is one entry: `DECODERS["mine"] = build_mine`
+(registered before the config is built or a run using it is loaded)."""
+
+
+def _model_config(preset_or_config: str | ModelConfig | object) -> ModelConfig:
+    """The ModelConfig of a preset name, a ModelConfig or a full Config."""
+    from aonet.config import Config, get_config
+
+    if isinstance(preset_or_config, str):
+        return get_config(preset_or_config).model
+    if isinstance(preset_or_config, Config):
+        return preset_or_config.model
+    if isinstance(preset_or_config, ModelConfig):
+        return preset_or_config
+    raise AonetError(f"build_model: expected a preset name or a config, got {type(preset_or_config).__name__}")
 
 
 def build_model(preset_or_config: str | ModelConfig | object = "onet") -> OccupancyNetwork:
     """Build an OccupancyNetwork from a preset name ("onet", "attn12", "tiny+attn34", ...), a ModelConfig, or
-    a full Config. Weights are randomly initialised, except the backbone when `pretrained` is set."""
-    from aonet.config import Config, get_config, validate_config
+    a full Config. Weights are randomly initialised (encoder first, then decoder), except the backbone when
+    `pretrained` is set. The decoder comes from `DECODERS[cfg.decoder]`.
 
-    if isinstance(preset_or_config, str):
-        cfg = get_config(preset_or_config).model
-    elif isinstance(preset_or_config, Config):
-        cfg = preset_or_config.model
-    elif isinstance(preset_or_config, ModelConfig):
-        cfg = preset_or_config
-    else:
-        raise AonetError(f"build_model: expected a preset name or a config, got {type(preset_or_config).__name__}")
+    Raises:
+        AonetError: a field out of range, or a decoder name that is not registered.
+    """
+    from aonet.config import validate_config
+
+    cfg = _model_config(preset_or_config)
     validate_config(cfg)
+    if cfg.decoder not in DECODERS:
+        raise AonetError(f"model.decoder = {cfg.decoder!r}: no such decoder; registered: {', '.join(DECODERS)}")
     encoder = ResNetEncoder(
         c_dim=cfg.c_dim,
         attention_layers=cfg.attention_layers,
@@ -101,5 +137,5 @@ def build_model(preset_or_config: str | ModelConfig | object = "onet") -> Occupa
     )
     if cfg.pretrained:
         encoder.load_backbone(cfg.pretrained)
-    decoder = OccupancyDecoder(c_dim=cfg.c_dim, hidden_size=cfg.hidden_size, n_blocks=cfg.n_blocks, norm=cfg.decoder_norm)
+    decoder = DECODERS[cfg.decoder](cfg)
     return OccupancyNetwork(encoder, decoder, config=cfg)
