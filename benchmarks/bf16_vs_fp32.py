@@ -33,8 +33,9 @@ def main() -> None:
     import aonet
     from aonet.config import apply_overrides, get_config
     from aonet.data import ShapeNetDataset, build_synthetic
-    from aonet.extract import ModelField, extract_mesh
+    from aonet.extract import ModelField
     from aonet.metrics import inside_mesh, iou
+    from aonet.mise import extract_mesh
     from aonet.training import train
 
     root = Path(args.out)

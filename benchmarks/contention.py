@@ -50,7 +50,8 @@ def _setup(quick: bool):
     from aonet.config import get_config
     from aonet.data.build import BuildSettings, _shape_rngs, write_shape
     from aonet.data.synthetic import generate_shape
-    from aonet.extract import ModelField, extract_mesh, probability_to_logit
+    from aonet.extract import ModelField, probability_to_logit
+    from aonet.mise import extract_mesh
     from aonet.reconstruct import Reconstructor
 
     work = Path(tempfile.mkdtemp(prefix="aonet-contention-"))

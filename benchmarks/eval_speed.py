@@ -19,7 +19,8 @@ import numpy as np
 import torch
 
 from aonet import metrics as M
-from aonet.extract import extract_mesh, probability_to_logit
+from aonet.extract import probability_to_logit
+from aonet.mise import extract_mesh
 
 
 def timed(fn, reps: int) -> tuple[float, float]:

@@ -26,8 +26,9 @@ import time
 import numpy as np
 import torch
 
-from aonet.extract import ModelField, extract_mesh, probability_to_logit
+from aonet.extract import ModelField, probability_to_logit
 from aonet.metrics import inside_mesh, iou
+from aonet.mise import extract_mesh
 from aonet.models import build_model
 from aonet.models.folded import FoldedDecoder
 

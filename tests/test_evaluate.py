@@ -115,7 +115,7 @@ def test_eval_accepts_onet_layout_and_counts_missing_meshes(tiny_data, tmp_path)
     from pykdtree.kdtree import KDTree
 
     from aonet.data import load_sample_dir
-    from aonet.extract import extract_mesh
+    from aonet.mise import extract_mesh
 
     split = "train"  # more shapes than the 1-per-category test split
     shapes = [(s, m) for s in ("03001627", "03636649") for m in (tiny_data / s / f"{split}.lst").read_text().split()]
