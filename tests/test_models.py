@@ -456,10 +456,11 @@ class _ToyDecoder(nn.Module):
         super().__init__()
         self.fc_in = nn.Linear(3 + c_dim, hidden)
         self.fc_out = nn.Linear(hidden, 1)
+        self.scale = nn.Parameter(torch.ones(1))  # a parameter outside any child module
 
     def forward(self, points: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         x = torch.cat([points, c[:, None].expand(-1, points.shape[1], -1)], dim=-1)  # (B, T, 3 + c_dim)
-        return self.fc_out(torch.relu(self.fc_in(x))).squeeze(-1)
+        return self.scale * self.fc_out(torch.relu(self.fc_in(x))).squeeze(-1)
 
 
 def test_decoder_registry_builds_saves_and_loads_a_new_decoder(monkeypatch, tmp_path):

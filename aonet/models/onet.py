@@ -77,6 +77,9 @@ class OccupancyNetwork(nn.Module):
         rows = [("encoder.features (ResNet)", count(enc.features))]
         rows += [(f"encoder.attention[{name}]", count(block)) for name, block in enc.attention.items()]
         rows.append(("encoder.fc", count(enc.fc)))
+        own = sum(p.numel() for p in self.decoder.parameters(recurse=False))
+        if own:  # parameters held by the decoder module itself, outside its children
+            rows.append(("decoder (own parameters)", own))
         for name, child in self.decoder.named_children():
             if isinstance(child, nn.ModuleList):
                 rows += [(f"decoder.{name}[{i}]", count(item)) for i, item in enumerate(child)]
