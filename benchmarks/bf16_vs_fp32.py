@@ -33,9 +33,10 @@ def main() -> None:
     import aonet
     from aonet.config import apply_overrides, get_config
     from aonet.data import BuildSettings, ShapeNetDataset, build_synthetic
-    from aonet.extract import ModelField, extract_mesh
+    from aonet.extract import ModelField
     from aonet.geometry import inside
     from aonet.metrics import iou
+    from aonet.mise import extract_mesh
     from aonet.training import train
 
     root = Path(args.out)

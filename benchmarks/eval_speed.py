@@ -20,7 +20,8 @@ import torch
 
 from aonet import geometry as G
 from aonet import metrics as M
-from aonet.extract import extract_mesh, probability_to_logit
+from aonet.geometry import probability_to_logit
+from aonet.mise import extract_mesh
 
 
 def timed(fn, reps: int) -> tuple[float, float]:

@@ -53,7 +53,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     import aonet
     from aonet.config import get_config
-    from aonet.extract import probability_to_logit
+    from aonet.geometry import probability_to_logit
     from aonet.reconstruct import Reconstructor
 
     work = Path(tempfile.mkdtemp(prefix="aonet-bench-"))
