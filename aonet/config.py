@@ -95,6 +95,28 @@ class TrainConfig:
     """Wrap the model in torch.compile (opt-in)."""
     device: str = "auto"
     """"auto" (cuda > mps > cpu), or any torch device string."""
+    lr_schedule: Literal["constant", "cosine", "step"] = "constant"
+    """Learning rate after the warmup: `constant` (ONet and the paper), `cosine` (from `lr` down to
+    `lr * lr_decay` over `lr_decay_steps` steps, then held) or `step` (times `lr_decay` every `lr_decay_steps`)."""
+    lr_warmup_steps: int = 0
+    """Linear warmup: step s < lr_warmup_steps uses lr * (s + 1) / lr_warmup_steps (0 = none)."""
+    lr_decay_steps: int = 0
+    """`cosine`: length of the decay after the warmup; `step`: steps between decays (needed by both)."""
+    lr_decay: float = 0.1
+    """`cosine`: final factor of lr; `step`: factor per decay; unused by `constant`."""
+    grad_clip: float = 0.0
+    """Clip the global L2 norm of the gradient to this value before each step (0 = off, as ONet)."""
+    channels_last: bool = False
+    """Run the image encoder in channels-last memory format (faster with bf16 on CPU; conv kernels differ)."""
+    sync_bn: bool = True
+    """Under DDP, take BatchNorm statistics over the global batch (`aonet.training.distributed`)."""
+    tensorboard: bool = True
+    """Write TensorBoard scalars and prediction images to `<run>/tb` (rank 0)."""
+    n_render: int = 4
+    """Validation shapes drawn into the TensorBoard prediction grid (0 = none)."""
+    keep_freed_memory: bool = True
+    """On a CPU device, set glibc's malloc to keep freed memory for reuse (`aonet.device.keep_freed_memory`):
+    process-wide and not undone after training; no effect on results, on GPUs or off glibc."""
 
 
 @dataclass
@@ -113,27 +135,33 @@ class Config:
 @dataclass(frozen=True)
 class Range:
     """The allowed values of one numeric config field (each item of a tuple field): lo..hi, either end open or
-    missing. `hi` may be a function of the field's section (a bound that depends on another field)."""
+    missing. `lo` and `hi` may be functions of the field's section (a bound that depends on another field)."""
 
-    lo: float | None = None
+    lo: float | Callable[[Any], float | None] | None = None
     hi: float | Callable[[Any], float | None] | None = None
     lo_open: bool = False
     hi_open: bool = False
     why: str = ""
 
+    def lower(self, section: Any) -> float | None:
+        return self.lo(section) if callable(self.lo) else self.lo
+
     def upper(self, section: Any) -> float | None:
         return self.hi(section) if callable(self.hi) else self.hi
 
+    def depends_on_others(self) -> bool:
+        return callable(self.lo) or callable(self.hi)
+
     def allows(self, value: float, section: Any) -> bool:
-        hi = self.upper(section)
+        lo, hi = self.lower(section), self.upper(section)
         if isinstance(value, float) and not math.isfinite(value):
             return False
-        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
+        if lo is not None and (value <= lo if self.lo_open else value < lo):
             return False
         return hi is None or (value < hi if self.hi_open else value <= hi)
 
     def describe(self, section: Any) -> str:
-        lo, hi = self.lo, self.upper(section)
+        lo, hi = self.lower(section), self.upper(section)
         if lo is not None and hi is not None:
             text = f"in {'(' if self.lo_open else '['}{lo:g}, {hi:g}{')' if self.hi_open else ']'}"
         elif lo is not None:
@@ -148,6 +176,11 @@ def _query_channels(model: ModelConfig) -> float | None:
     if not model.attention_layers:
         return None
     return model.encoder_width << (min(model.attention_layers) - 1)
+
+
+def _decay_steps_min(train: TrainConfig) -> float:
+    """lr_decay_steps may be 0 only when no schedule uses it."""
+    return 0 if train.lr_schedule == "constant" else 1
 
 
 RANGES: dict[str, Range] = {
@@ -174,30 +207,56 @@ RANGES: dict[str, Range] = {
     "train.val_batch_size": Range(1),
     "train.val_points": Range(1),
     "train.seed": Range(0),
+    "train.lr_warmup_steps": Range(0, why="steps, 0 = no warmup"),
+    "train.lr_decay_steps": Range(_decay_steps_min, why="steps; lr_schedule cosine and step need >= 1"),
+    "train.lr_decay": Range(0, 1, why="a factor of lr"),
+    "train.grad_clip": Range(0, why="maximum gradient norm, 0 = off"),
+    "train.n_render": Range(0, why="shapes, 0 = none"),
 }
 """One rule per numeric field ("section.field" -> Range), checked by `validate_config` whenever a config is built
 from presets, overridden or read from JSON. Every int/float field (and tuple of them) has an entry."""
 
 
 def validate_config(cfg: Config | ModelConfig | DataConfig | TrainConfig, where: str = "") -> None:
-    """Check every numeric field of a config (or of one section) against RANGES.
+    """Check every field of a config (or of one section) that has a rule: numeric fields against RANGES (and
+    integer fields for integers), choice fields (`Literal`) against their choices. Fields set in Python bypass
+    `apply_overrides`' typing, so `train` checks again here.
 
     Raises:
-        AonetError: the first field out of range, named with its value and the allowed range.
+        AonetError: the first bad field, named with its value and what it must be.
     """
     if isinstance(cfg, Config):
         for name in ("model", "data", "train"):
             validate_config(getattr(cfg, name), where)
         return
     section = {ModelConfig: "model", DataConfig: "data", TrainConfig: "train"}[type(cfg)]
-    rules = [(f.name, RANGES[f"{section}.{f.name}"]) for f in dataclasses.fields(cfg) if f"{section}.{f.name}" in RANGES]
-    rules.sort(key=lambda item: callable(item[1].hi))  # bounds that depend on other fields after those fields
+    hints = typing.get_type_hints(type(cfg))
+    rules = [(f.name, RANGES.get(f"{section}.{f.name}")) for f in dataclasses.fields(cfg)]
+    rules.sort(key=lambda item: item[1] is not None and item[1].depends_on_others())  # bounds on other fields last
     for name, rule in rules:
         value = getattr(cfg, name)
-        for item in value if isinstance(value, tuple) else (value,):
-            if isinstance(item, bool) or not isinstance(item, (int, float)) or not rule.allows(item, cfg):
-                key = f"{where}.{section}.{name}" if where else f"{section}.{name}"
-                raise AonetError(f"{key} = {_show(value)}: must be {rule.describe(cfg)}")
+        problem = _choice_problem(value, hints[name]) if rule is None else _range_problem(value, hints[name], rule, cfg)
+        if problem:
+            key = f"{where}.{section}.{name}" if where else f"{section}.{name}"
+            raise AonetError(f"{key} = {_show(value)}: must be {problem}")
+
+
+def _choice_problem(value: Any, hint: Any) -> str | None:
+    """What is wrong with the value of a `Literal` field (None if it is one of the choices or not a choice field)."""
+    if typing.get_origin(hint) is Literal and value not in typing.get_args(hint):
+        return "one of " + ", ".join(map(repr, typing.get_args(hint)))
+    return None
+
+
+def _range_problem(value: Any, hint: Any, rule: Range, section: Any) -> str | None:
+    """What is wrong with a numeric field's value (each item of a tuple) under `rule`, or None."""
+    integer = hint is int or (typing.get_origin(hint) is tuple and int in typing.get_args(hint))
+    for item in value if isinstance(value, tuple) else (value,):
+        if isinstance(item, bool) or not isinstance(item, (int, float)) or not rule.allows(item, section):
+            return rule.describe(section)
+        if integer and not isinstance(item, int):
+            return "an integer " + rule.describe(section)
+    return None
 
 
 def _show(value: Any) -> str:
@@ -289,43 +348,57 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
 def _coerce(value: Any, hint: Any, where: str) -> Any:
     """Convert a JSON or command-line value to the field's declared type, or raise AonetError."""
     origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
     if origin in (typing.Union, types.UnionType):
-        if value is None or (isinstance(value, str) and value.lower() in ("none", "null", "")):
-            if type(None) in args:
-                return None
-        others = [a for a in args if a is not type(None)]
-        return _coerce(value, others[0], where)
+        return _coerce_optional(value, typing.get_args(hint), where)
     if origin is Literal:
-        if value not in args:
-            raise AonetError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
+        if value not in typing.get_args(hint):
+            raise AonetError(f"{where}: {value!r} is not one of {', '.join(map(repr, typing.get_args(hint)))}")
         return value
     if origin is tuple:
-        if isinstance(value, str):
-            value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
-        if not isinstance(value, (list, tuple)):
-            raise AonetError(f"{where}: expected a list, got {value!r}")
-        item = args[0] if args else str
-        out = tuple(_coerce(v, item, where) for v in value)
-        if args and args[-1] is not Ellipsis and len(out) != len(args):
-            raise AonetError(f"{where}: expected {len(args)} values, got {len(out)}")
-        return out
-    try:
-        if hint is bool:
-            if isinstance(value, str):
-                if value.lower() in ("1", "true", "yes", "on"):
-                    return True
-                if value.lower() in ("0", "false", "no", "off"):
-                    return False
-                raise ValueError(value)
-            return bool(value)
-        if hint in (int, float, str):
-            if hint is int and isinstance(value, float) and not value.is_integer():
-                raise ValueError(value)
-            return hint(value)
-    except (TypeError, ValueError):
-        raise AonetError(f"{where}: cannot read {value!r} as {hint.__name__}") from None
+        return _coerce_tuple(value, typing.get_args(hint), where)
+    if hint in (bool, int, float, str):
+        try:
+            return _coerce_bool(value) if hint is bool else _coerce_scalar(value, hint)
+        except (TypeError, ValueError):
+            raise AonetError(f"{where}: cannot read {value!r} as {hint.__name__}") from None
     return value
+
+
+def _coerce_optional(value: Any, args: tuple[Any, ...], where: str) -> Any:
+    """`X | None`: None, "none", "null" or "" give None; anything else is read as the first other type."""
+    if type(None) in args and (value is None or (isinstance(value, str) and value.lower() in ("none", "null", ""))):
+        return None
+    return _coerce(value, next(a for a in args if a is not type(None)), where)
+
+
+def _coerce_tuple(value: Any, args: tuple[Any, ...], where: str) -> tuple[Any, ...]:
+    """A list, or a comma-separated string ("1,2" or "(1, 2)"), as a tuple of the declared item type."""
+    if isinstance(value, str):
+        value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
+    if not isinstance(value, (list, tuple)):
+        raise AonetError(f"{where}: expected a list, got {value!r}")
+    out = tuple(_coerce(v, args[0] if args else str, where) for v in value)
+    if args and args[-1] is not Ellipsis and len(out) != len(args):
+        raise AonetError(f"{where}: expected {len(args)} values, got {len(out)}")
+    return out
+
+
+def _coerce_bool(value: Any) -> bool:
+    """True / False from a bool, a number, or 1/0, true/false, yes/no, on/off (any case); ValueError otherwise."""
+    if not isinstance(value, str):
+        return bool(value)
+    if value.lower() in ("1", "true", "yes", "on"):
+        return True
+    if value.lower() in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(value)
+
+
+def _coerce_scalar(value: Any, hint: type) -> Any:
+    """int, float or str of `value`; a float with a fractional part is not an int (ValueError)."""
+    if hint is int and isinstance(value, float) and not value.is_integer():
+        raise ValueError(value)
+    return hint(value)
 
 
 def _fill(cls: type, data: dict[str, Any], where: str) -> Any:

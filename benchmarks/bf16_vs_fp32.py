@@ -44,11 +44,11 @@ def main() -> None:
                         n_surface=20000, progress=False)
     cfg = apply_overrides(get_config("onet"), [
         "train.amp=bf16", "train.batch_size=16", f"train.max_steps={args.steps}", f"train.validate_every={args.steps}",
-        f"train.checkpoint_every={args.steps}", "data.workers=2", "train.val_points=20000"])
+        f"train.checkpoint_every={args.steps}", "data.workers=2", "train.val_points=20000", "train.channels_last=true"])
     cfg.data.root = str(data)
     if not (run / "model.safetensors").exists():
         t0 = time.time()
-        train(cfg, run, resume=True, progress=False, channels_last=True)
+        train(cfg, run, resume=True, progress=False)
         print(f"trained {args.steps} steps in {time.time() - t0:.0f} s")
     model = aonet.load_model(run)
     ds = ShapeNetDataset(data, "test", img_size=cfg.data.img_size)

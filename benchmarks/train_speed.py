@@ -162,7 +162,7 @@ def bench_data(args) -> float:
     from torch.utils.data import DataLoader
 
     from aonet.data import ShapeNetDataset, build_synthetic
-    from aonet.training import StepBatchSampler, _TrainItems
+    from aonet.training.sampling import StepBatchSampler, TrainItems
 
     root = Path(args.data_root) if args.data_root else Path(tempfile.gettempdir()) / "aonet_bench_data"
     if not (root / "metadata.yaml").is_file():
@@ -175,7 +175,7 @@ def bench_data(args) -> float:
     kw = dict(num_workers=args.workers, batch_sampler=sampler)
     if args.workers:
         kw["prefetch_factor"] = 2
-    loader = iter(DataLoader(_TrainItems(ds), **kw))
+    loader = iter(DataLoader(TrainItems(ds), **kw))
     next(loader)  # worker start-up is not throughput
     t = time.perf_counter()
     for _ in range(n_batches):
@@ -200,8 +200,8 @@ def loss_curves(steps: int) -> dict[str, list[float]]:
             cfg = get_config("tiny")
             cfg.data.root = str(root)
             cfg.train.amp, cfg.train.max_steps, cfg.train.log_every = amp, steps, 10
-            cfg.train.validate_every = steps
-            run = train(cfg, Path(tmp) / name, progress=False, tensorboard=False, channels_last=cl)
+            cfg.train.validate_every, cfg.train.tensorboard, cfg.train.channels_last = steps, False, cl
+            run = train(cfg, Path(tmp) / name, progress=False)
             curves[name] = [e["loss"] for e in read_log(run, "train")]
     return curves
 

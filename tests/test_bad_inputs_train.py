@@ -37,7 +37,7 @@ def data(tmp_path_factory) -> Path:
 def trained(data, tmp_path_factory) -> Path:
     """A finished 2-step tiny run (model.safetensors + config.json)."""
     return train(tiny_cfg(data, max_steps=2, validate_every=2), tmp_path_factory.mktemp("trained") / "run",
-                 progress=False, tensorboard=False)
+                 progress=False)
 
 
 def _stopped_before_first_checkpoint(data: Path, run: Path) -> Path:
@@ -49,7 +49,7 @@ def _stopped_before_first_checkpoint(data: Path, run: Path) -> Path:
 
     with pytest.raises(RuntimeError, match="killed"):
         train(tiny_cfg(data, max_steps=4, checkpoint_every=1000, validate_every=1000), run, progress=False,
-              tensorboard=False, on_step=die)
+              on_step=die)
     assert (run / TRAIN_CONFIG_FILE).is_file() and not (run / LATEST).exists()
     return run
 

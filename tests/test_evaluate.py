@@ -101,7 +101,8 @@ def test_generate_and_eval_briefly_trained(tiny_data, tmp_path):
     cfg = get_config("tiny")
     cfg.data.root = str(tiny_data)
     cfg.train.validate_every = 1000
-    run = train(cfg, tmp_path / "run", max_steps=60, progress=False, tensorboard=False, n_render=0)
+    cfg.train.tensorboard, cfg.train.n_render = False, 0
+    run = train(cfg, tmp_path / "run", max_steps=60, progress=False)
     generate(run, tiny_data, "test", tmp_path / "gen", device="cpu", progress=False,
              options=ExtractOptions(resolution0=16))  # fmt: skip
     summary = evaluate(tmp_path / "gen", tiny_data, "test", tmp_path / "eval", n_samples=20_000, bootstrap=100,

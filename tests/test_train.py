@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -22,13 +23,13 @@ from aonet.training import (
     LATEST,
     StepBatchSampler,
     TrainingDiverged,
-    _ValItems,
     occupancy_loss,
     read_log,
     step_indices,
     train,
     validate,
 )
+from aonet.training.sampling import ValItems
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -47,8 +48,10 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def tiny_cfg(root: Path, **train):
+    """The tiny preset on `root` with train fields set (TensorBoard off unless train sets it)."""
     cfg = get_config("tiny")
     cfg.data.root = str(root)
+    cfg.train.tensorboard = False
     for key, value in train.items():
         setattr(cfg.train, key, value)
     return cfg
@@ -97,7 +100,7 @@ def test_data_order_is_a_pure_function_of_seed_and_step():
 
 def test_loss_falls_val_iou_rises_and_best_checkpoint_is_best(tiny_data, tmp_path):
     # on 4 training shapes, generalisation is not the question: validate on the training shapes (view 0)
-    cfg = tiny_cfg(tiny_data, max_steps=160, validate_every=40, log_every=20)
+    cfg = tiny_cfg(tiny_data, max_steps=160, validate_every=40, log_every=20, tensorboard=True)
     cfg.data.val_split = "train"
     run = train(cfg, tmp_path / "run", progress=False)
 
@@ -112,7 +115,7 @@ def test_loss_falls_val_iou_rises_and_best_checkpoint_is_best(tiny_data, tmp_pat
     from aonet.models import build_model
 
     val_ds = ShapeNetDataset(tiny_data, "train", img_size=64, n_points=512, random_view=False, with_points_iou=True)
-    items = torch.utils.data.DataLoader(_ValItems(val_ds, cfg.train.val_points, 0), batch_size=8)
+    items = torch.utils.data.DataLoader(ValItems(val_ds, cfg.train.val_points, 0), batch_size=8)
     torch.manual_seed(0)
     untrained = validate(build_model(cfg.model), items)
     best = max(vals, key=lambda v: v["val_iou"])
@@ -130,7 +133,7 @@ def test_loss_falls_val_iou_rises_and_best_checkpoint_is_best(tiny_data, tmp_pat
 
 def test_select_on_loss_keeps_lowest_val_loss(tiny_data, tmp_path):
     cfg = tiny_cfg(tiny_data, max_steps=60, validate_every=20, select_metric="loss")
-    run = train(cfg, tmp_path / "run", progress=False, tensorboard=False)
+    run = train(cfg, tmp_path / "run", progress=False)
     vals = read_log(run, "val")
     best = min(vals, key=lambda v: v["val_loss"])
     assert json.loads((run / "summary.json").read_text())["best_step"] == best["step"]
@@ -149,7 +152,7 @@ def straight_run(tiny_data, tmp_path_factory) -> Path:
     torch.set_num_threads(1)  # as the subprocesses (--threads 1): the same reduction order
     try:
         cfg = tiny_cfg(tiny_data, max_steps=KILL_STEPS, checkpoint_every=20, validate_every=40)
-        return train(cfg, tmp_path_factory.mktemp("straight") / "run", progress=False, tensorboard=False)
+        return train(cfg, tmp_path_factory.mktemp("straight") / "run", progress=False)
     finally:
         torch.set_num_threads(threads)
 
@@ -258,20 +261,20 @@ def test_sigterm_and_sigusr1_save_latest_exit_with_their_codes_and_resume_bit_id
 
 def test_signal_handlers_are_restored_after_training(tiny_data, tmp_path):
     before = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGUSR1, signal.SIGINT)}
-    train(tiny_cfg(tiny_data, max_steps=2, validate_every=2), tmp_path / "run", progress=False, tensorboard=False)
+    train(tiny_cfg(tiny_data, max_steps=2, validate_every=2), tmp_path / "run", progress=False)
     assert {s: signal.getsignal(s) for s in before} == before
 
 
 def test_resume_extends_a_finished_run_and_checks_the_config(tiny_data, tmp_path):
     cfg = tiny_cfg(tiny_data, max_steps=20, validate_every=10, checkpoint_every=10)
-    run = train(cfg, tmp_path / "run", progress=False, tensorboard=False)
+    run = train(cfg, tmp_path / "run", progress=False)
     with pytest.raises(AonetError, match="already holds a training run"):
         train(cfg, run, progress=False)
     cfg.train.lr = 5e-4
     with pytest.raises(AonetError, match="train.lr"):
         train(cfg, run, resume=True, progress=False)
     cfg.train.lr = get_config("tiny").train.lr
-    train(cfg, run, resume=True, max_steps=30, progress=False, tensorboard=False)
+    train(cfg, run, resume=True, max_steps=30, progress=False)
     assert load_checkpoint(run / LATEST).train_state["step"] == 30
 
 
@@ -293,7 +296,7 @@ def test_ddp_two_gloo_processes_follow_the_single_process_curve(tiny_data, tmp_p
     assert ddp.returncode == 0, ddp.stderr[-3000:]
     assert "2 process(es)" in ddp.stderr
     cfg = tiny_cfg(tiny_data, max_steps=steps, log_every=1, validate_every=6, checkpoint_every=6)
-    single = train(cfg, tmp_path / "single", progress=False, tensorboard=False)
+    single = train(cfg, tmp_path / "single", progress=False)
 
     ddp_loss = [e["loss"] for e in read_log(tmp_path / "ddp", "train")]
     one_loss = [e["loss"] for e in read_log(single, "train")]
@@ -399,7 +402,7 @@ def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_good_checkpoint(
     ds = _PoisonedAfter(ShapeNetDataset(tiny_data, "train", img_size=64, n_points=512), n=8 * 25)
     with pytest.raises(TrainingDiverged, match=r"loss became nan at step 26 because the training data is not finite: "
                        r"NaN or inf in item \d+ \(points\).*latest.safetensors \(step 20\)"):
-        train(cfg, tmp_path / "run", train_dataset=ds, progress=False, tensorboard=False)
+        train(cfg, tmp_path / "run", train_dataset=ds, progress=False)
     ckpt = load_checkpoint(tmp_path / "run" / LATEST)
     assert ckpt.train_state["step"] == 20
     assert all(torch.isfinite(v).all() for v in ckpt.model_state.values() if v.is_floating_point())
@@ -408,11 +411,14 @@ def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_good_checkpoint(
 @pytest.mark.parametrize(
     "override, message",
     [
-        ({"batch_size": 0}, "train.batch_size must be a positive integer"),
-        ({"lr": -1.0}, "train.lr must be a positive number"),
-        ({"threshold": 1.5}, r"train.threshold must lie in \(0, 1\)"),
+        ({"batch_size": 0}, "train.batch_size = 0: must be >= 1"),
+        ({"batch_size": 8.0}, r"train.batch_size = 8.0: must be an integer >= 1"),
+        ({"lr": -1.0}, "train.lr = -1.0: must be > 0"),
+        ({"threshold": 1.5}, r"train.threshold = 1.5: must be in \(0, 1\)"),
         ({"amp": "fp16"}, "fp16 needs CUDA"),
-        ({"max_steps": -1}, "train.max_steps must be >= 0"),
+        ({"amp": "fp8"}, "train.amp = 'fp8': must be one of 'none', 'bf16', 'fp16'"),
+        ({"max_steps": -1}, "train.max_steps = -1: must be >= 0"),
+        ({"lr_schedule": "cosine"}, r"train.lr_decay_steps = 0: must be >= 1 \(steps; lr_schedule cosine"),
     ],
 )
 def test_bad_config_is_rejected(tiny_data, tmp_path, override, message):
@@ -433,8 +439,8 @@ def test_cli_reports_errors_without_traceback(tiny_data, tmp_path):
 
 
 def test_bf16_autocast_channels_last_trains(tiny_data, tmp_path):
-    cfg = tiny_cfg(tiny_data, max_steps=30, validate_every=30, amp="bf16", log_every=10)
-    run = train(cfg, tmp_path / "run", progress=False, tensorboard=False, channels_last=True)
+    cfg = tiny_cfg(tiny_data, max_steps=30, validate_every=30, amp="bf16", log_every=10, channels_last=True)
+    run = train(cfg, tmp_path / "run", progress=False)
     losses = [e["loss"] for e in read_log(run, "train")]
     assert all(torch.isfinite(torch.tensor(losses))) and losses[-1] < losses[0]
 
@@ -442,9 +448,9 @@ def test_bf16_autocast_channels_last_trains(tiny_data, tmp_path):
 @pytest.mark.slow
 def test_torch_compile_matches_eager(tiny_data, tmp_path):
     cfg = tiny_cfg(tiny_data, max_steps=5, validate_every=5, log_every=1)
-    eager = [e["loss"] for e in read_log(train(cfg, tmp_path / "eager", progress=False, tensorboard=False), "train")]
+    eager = [e["loss"] for e in read_log(train(cfg, tmp_path / "eager", progress=False), "train")]
     cfg.train.compile = True
-    comp = [e["loss"] for e in read_log(train(cfg, tmp_path / "comp", progress=False, tensorboard=False), "train")]
+    comp = [e["loss"] for e in read_log(train(cfg, tmp_path / "comp", progress=False), "train")]
     assert comp == pytest.approx(eager, rel=1e-3)
 
 
@@ -464,5 +470,146 @@ def test_result_does_not_depend_on_the_number_of_workers(tiny_data, tmp_path):
     for workers in (0, 2):
         cfg = tiny_cfg(tiny_data, max_steps=6, validate_every=6, checkpoint_every=6)
         cfg.data.workers = workers
-        runs.append(_weights(train(cfg, tmp_path / f"w{workers}", progress=False, tensorboard=False) / LATEST))
+        runs.append(_weights(train(cfg, tmp_path / f"w{workers}", progress=False) / LATEST))
     assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])
+
+
+# ------------------------------------------------------------------------------------------------ schedule, clipping
+
+
+def test_lr_schedule_at_given_steps():
+    """lr_factor against values worked out by hand: warmup (s+1)/W; cosine 1 -> lr_decay over D steps, then held;
+    step x lr_decay every D steps; the default (constant, no warmup) is 1 everywhere and leaves Adam alone."""
+    import math
+
+    from aonet.config import TrainConfig
+    from aonet.training import lr_factor
+    from aonet.training.schedule import is_scheduled
+
+    const = TrainConfig()
+    assert not is_scheduled(const) and {lr_factor(const, s) for s in (0, 1, 10**6)} == {1.0}
+    warm = TrainConfig(lr_warmup_steps=4)
+    assert [lr_factor(warm, s) for s in range(6)] == [0.25, 0.5, 0.75, 1.0, 1.0, 1.0] and is_scheduled(warm)
+    cos = TrainConfig(lr_schedule="cosine", lr_warmup_steps=2, lr_decay_steps=10, lr_decay=0.1)
+    assert lr_factor(cos, 0) == 0.5 and lr_factor(cos, 2) == 1.0
+    assert lr_factor(cos, 7) == pytest.approx(0.55)  # half way: 0.1 + 0.9 * (1 + cos(pi/2)) / 2
+    assert lr_factor(cos, 2 + 10 / 3) == pytest.approx(0.1 + 0.9 * (1 + math.cos(math.pi / 3)) / 2)
+    assert lr_factor(cos, 12) == pytest.approx(0.1) and lr_factor(cos, 500) == pytest.approx(0.1)
+    step = TrainConfig(lr_schedule="step", lr_decay_steps=3, lr_decay=0.5)
+    assert [lr_factor(step, s) for s in range(8)] == [1, 1, 1, 0.5, 0.5, 0.5, 0.25, 0.25]
+
+
+def test_schedule_and_clipping_are_recorded_resume_bit_exactly_and_clipping_changes_the_run(tiny_data, tmp_path):
+    """Cosine warmup + gradient clipping: 3 steps then --resume to 6 equals 6 steps straight (the LR is a function
+    of the step); the logged LR follows lr_factor; clipping keeps the run finite and changes it; the run options
+    are recorded in train_config.json, and a resume may change TensorBoard but not the memory format."""
+    from aonet.training import lr_factor
+
+    opts = dict(max_steps=6, log_every=1, validate_every=6, checkpoint_every=3, lr_schedule="cosine",
+                lr_warmup_steps=2, lr_decay_steps=4, grad_clip=0.05, keep_freed_memory=False)
+    cfg = tiny_cfg(tiny_data, **opts)
+    straight = train(cfg, tmp_path / "straight", progress=False)
+    resumed = train(cfg, tmp_path / "resumed", max_steps=3, progress=False)
+    train(cfg, resumed, resume=True, progress=False)
+    a, b = _weights(straight / LATEST), _weights(resumed / LATEST)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    lrs = [e["lr"] for e in read_log(straight, "train")]
+    assert lrs == pytest.approx([cfg.train.lr * lr_factor(cfg.train, s) for s in range(6)], rel=1e-12)
+    assert lrs[0] == pytest.approx(cfg.train.lr / 2) and lrs[-1] < lrs[2]
+
+    unclipped = _weights(train(tiny_cfg(tiny_data, **{**opts, "grad_clip": 0.0}), tmp_path / "free", progress=False)
+                         / LATEST)
+    assert all(torch.isfinite(v).all() for v in a.values() if v.is_floating_point())
+    assert any(not torch.equal(a[k], unclipped[k]) for k in a if a[k].is_floating_point())
+    assert all(math.isfinite(e["loss"]) for e in read_log(straight, "train"))
+
+    recorded = json.loads((straight / "train_config.json").read_text())["train"]
+    assert {k: recorded[k] for k in ("lr_schedule", "grad_clip", "channels_last", "sync_bn", "tensorboard",
+                                     "n_render", "keep_freed_memory")} == {
+        "lr_schedule": "cosine", "grad_clip": 0.05, "channels_last": False, "sync_bn": True, "tensorboard": False,
+        "n_render": 4, "keep_freed_memory": False}
+    assert json.loads((straight / "summary.json").read_text())["allocator_tuned"] is False
+    with pytest.raises(AonetError, match="train.channels_last: run has False, requested True"):
+        train(tiny_cfg(tiny_data, **{**opts, "channels_last": True}), straight, resume=True, progress=False)
+    with pytest.raises(AonetError, match="train.grad_clip: run has 0.05, requested 0.1"):
+        train(tiny_cfg(tiny_data, **{**opts, "grad_clip": 0.1}), straight, resume=True, progress=False)
+    train(tiny_cfg(tiny_data, **{**opts, "tensorboard": True, "max_steps": 7}), straight, resume=True, progress=False)
+    assert load_checkpoint(straight / LATEST).train_state["step"] == 7
+
+
+# ------------------------------------------------------------------------------------------------ validation IoU
+
+
+class _FixedField(torch.nn.Module):
+    """A stand-in network with given logits (B, N): encode returns the shape's index in the batch as its code,
+    decode the logits of the points asked for (each point's x coordinate is its index 0..N-1)."""
+
+    def __init__(self, logits: torch.Tensor):
+        super().__init__()
+        self.logits = logits
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        return torch.arange(images.shape[0])
+
+    def decode(self, points: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return self.logits[c][:, points[0, :, 0].long()]
+
+
+def test_validation_iou_follows_metrics_iou_on_both_empty_and_normal_shapes():
+    """Shape 0: prediction and ground truth both empty (IoU undefined: NaN, dropped); shape 1: 2 of 3 inside
+    points found plus 1 false positive (IoU 2/4); shape 2: all right (IoU 1). validate -- in chunks of 2 points
+    -- must give metrics.iou's per-shape values and their nanmean; all shapes undefined gives NaN, never 1."""
+    import numpy as np
+
+    from aonet.metrics import iou
+    from aonet.training.validation import mean_metrics
+
+    tau = 0.2
+    gt = torch.tensor([[0, 0, 0, 0, 0], [1, 1, 1, 0, 0], [0, 1, 1, 0, 1]], dtype=torch.float32)
+    prob = torch.tensor([[0.1, 0.0, 0.19, 0.1, 0.0], [0.9, 0.25, 0.1, 0.5, 0.0], [0.0, 0.3, 1.0, 0.1, 0.8]])
+    logits = torch.logit(prob.clamp(1e-6, 1 - 1e-6))
+    n = gt.shape[1]
+    points = torch.zeros(3, n, 3)
+    points[:, :, 0] = torch.arange(n)
+    batch = {"image": torch.zeros(3, 3, 4, 4), "points": points, "occupancies": torch.zeros(3, n),
+             "points_iou": points, "occupancies_iou": gt}
+    sums = validate(_FixedField(logits), [batch], threshold=tau, chunk_points=6)  # 6 // 3 = 2 points per call
+    reference = [iou((p >= tau).numpy(), g.numpy()) for p, g in zip(prob, gt, strict=True)]
+    assert np.isnan(reference[0]) and reference[1:] == [0.5, 1.0]
+    assert sums["n"] == 3 and sums["iou_n"] == 2 and sums["iou_sum"] == pytest.approx(1.5)
+    assert mean_metrics(sums)["iou"] == pytest.approx(float(np.nanmean(reference)))
+    empty = validate(_FixedField(logits[:1]), [{k: v[:1] for k, v in batch.items()}], threshold=tau)
+    assert empty["iou_n"] == 0 and math.isnan(mean_metrics(empty)["iou"])
+
+
+class _EmptyGroundTruth(torch.utils.data.Dataset):
+    """Wraps a validation dataset; every shape's points_iou are outside (an empty ground truth)."""
+
+    def __init__(self, ds):
+        self.ds = ds
+
+    def __len__(self):
+        return len(self.ds)
+
+    def __getitem__(self, idx):
+        item = dict(self.ds[idx])
+        item["occupancies_iou"] = torch.zeros_like(item["occupancies_iou"])
+        return item
+
+
+def test_a_run_whose_validation_iou_is_always_undefined_keeps_its_final_weights(tiny_data, tmp_path):
+    """Empty ground truth and a threshold no tiny network reaches in 2 steps: every shape's IoU is undefined, so
+    every val IoU is NaN. No validation is taken as the best (summary best None), and model.safetensors holds the
+    final weights instead of being missing."""
+    from aonet.data import ShapeNetDataset
+
+    val = _EmptyGroundTruth(ShapeNetDataset(tiny_data, "val", img_size=64, n_points=512, with_points_iou=True))
+    cfg = tiny_cfg(tiny_data, max_steps=2, validate_every=1, threshold=0.999999)
+    run = train(cfg, tmp_path / "run", val_dataset=val, progress=False)
+    vals = read_log(run, "val")
+    assert [v["step"] for v in vals] == [1, 2] and all(math.isnan(v["val_iou"]) for v in vals)
+    assert all(v["best"] is None for v in vals)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["best"] is None and summary["best_step"] is None
+    final, best = _weights(run / LATEST), load_model(run).state_dict()
+    assert all(torch.equal(final[k], best[k]) for k in best)

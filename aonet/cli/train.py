@@ -43,8 +43,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides, e.g. train.lr=1e-3 train.amp=bf16 data.workers=2")
     p.add_argument("--device", help="auto (cuda > mps > cpu), cpu, cuda, cuda:1, mps (sets train.device)")
-    p.add_argument("--channels-last", action="store_true", help="channels-last encoder (faster with bf16 on CPU)")
-    p.add_argument("--no-sync-bn", action="store_true", help="under DDP, keep per-process BatchNorm statistics")
+    p.add_argument("--channels-last", action="store_true",
+                   help="channels-last encoder, faster with bf16 on CPU (sets train.channels_last=true)")
+    p.add_argument("--no-sync-bn", action="store_true",
+                   help="under DDP, keep per-process BatchNorm statistics (sets train.sync_bn=false)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_train)
     register_experiment(subparsers)
@@ -52,23 +54,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from aonet.config import apply_overrides, get_config
-    from aonet.training import resolve_resume_config, train
+    from aonet.training import command_config, train
 
-    if args.resume:
-        cfg = resolve_resume_config(args.out, preset=args.preset, data_root=args.data, device=args.device,
-                                    overrides=args.set)
-    else:
-        cfg = get_config(args.preset or "onet")
-        if args.data:
-            cfg.data.root = args.data
-        if args.device:
-            cfg.train.device = args.device
-        apply_overrides(cfg, args.set)
-    run_dir = train(
-        cfg, args.out, resume=args.resume, max_steps=args.max_steps, max_time=args.max_time,
-        progress=not args.no_progress, sync_bn=not args.no_sync_bn, channels_last=args.channels_last,
-    )
+    overrides = list(args.set)
+    if args.channels_last:
+        overrides.append("train.channels_last=true")
+    if args.no_sync_bn:
+        overrides.append("train.sync_bn=false")
+    cfg = command_config(args.out, resume=args.resume, preset=args.preset, data_root=args.data, device=args.device,
+                         overrides=overrides)
+    run_dir = train(cfg, args.out, resume=args.resume, max_steps=args.max_steps, max_time=args.max_time,
+                    progress=not args.no_progress)
     print(f"run directory: {run_dir}")
     return 0
 
