@@ -71,13 +71,17 @@ def fast_bf16(device: torch.device | str) -> bool:
 def keep_freed_memory() -> bool:
     """Make glibc's malloc keep freed memory for reuse instead of returning it to the OS at once.
 
-    PyTorch's CPU allocator calls malloc/free for every tensor, and glibc serves each block of 32 MiB or more
-    (one bf16 activation of the decoder at batch 32 x 2048 points x 256 channels) with fresh mmap pages: the
-    first touch of every page is a page fault, ~9 ms per such tensor on the 2-core reference machine and about a
-    third of a decoder training step. After this call (M_MMAP_MAX = 0, trim threshold 2 GiB, top pad 256 MiB)
-    large blocks come from the heap and freed ones are reused. Process-wide and cheap to call again; the
-    process keeps its peak heap until it exits. Linux with glibc only: returns False, changing nothing,
-    elsewhere or when the environment sets AONET_KEEP_FREED_MEMORY=0.
+    PyTorch's CPU allocator calls malloc/free for every tensor, and glibc serves each large block (from 32 MiB,
+    e.g. one bf16 activation of the decoder at batch 32 x 2048 points x 256 channels) with fresh mmap pages: the
+    first touch of every page is a page fault, a sizeable part of a decoder training step on a CPU
+    (BENCHMARKS.md, train_speed). After this call (M_MMAP_MAX = 0, trim threshold 2 GiB, top pad 256 MiB)
+    large blocks come from the heap and freed ones are reused. Process-wide and cheap to call again; it cannot
+    be undone, and the process keeps its peak heap until it exits. Linux with glibc only: returns False,
+    changing nothing, elsewhere or when the environment sets AONET_KEEP_FREED_MEMORY=0.
+
+    Nothing in the library calls it implicitly except training on a CPU device, and only as its config asks:
+    `train.keep_freed_memory` (default True, recorded in the run's train_config.json; summary.json says whether
+    it took effect as "allocator_tuned").
     """
     if os.environ.get("AONET_KEEP_FREED_MEMORY", "1") == "0" or not sys.platform.startswith("linux"):
         return False

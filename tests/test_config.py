@@ -98,3 +98,23 @@ def test_ranges_are_checked_on_build_override_and_json():
     cfg.model.hidden_size, cfg.train.lr = 32, math.nan
     with pytest.raises(AonetError, match="train.lr = nan"):
         validate_config(cfg)
+
+
+def test_fields_set_in_python_are_checked_like_overrides():
+    """validate_config is the one place for field rules: ranges whose bound depends on another field, integer
+    fields, and choice fields set directly in Python (which skip apply_overrides' typing)."""
+    from aonet.config import validate_config
+
+    with pytest.raises(AonetError, match=r"train.lr_decay_steps = 0: must be >= 1 \(steps; lr_schedule cosine"):
+        apply_overrides(get_config("tiny"), ["train.lr_schedule=step"])
+    cfg = apply_overrides(get_config("tiny"), ["train.lr_schedule=cosine", "train.lr_decay_steps=100"])
+    assert (cfg.train.lr_schedule, cfg.train.lr_decay_steps) == ("cosine", 100)
+    for field, value, match in [("select_metric", "dice", r"train.select_metric = 'dice': must be one of 'iou', 'loss'"),
+                                ("val_points", 10.0, r"train.val_points = 10.0: must be an integer >= 1"),
+                                ("grad_clip", -1.0, r"train.grad_clip = -1.0: must be >= 0"),
+                                ("lr_decay", 1.5, r"train.lr_decay = 1.5: must be in \[0, 1\]")]:
+        cfg = get_config("tiny")
+        setattr(cfg.train, field, value)
+        with pytest.raises(AonetError, match=match):
+            validate_config(cfg)
+    assert config_from_dict({"train": {"batch_size": 8.0}}).train.batch_size == 8  # JSON 8.0 reads as an int

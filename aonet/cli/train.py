@@ -37,7 +37,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue OUT with its own config: from OUT/checkpoints/latest.safetensors, or from step 0 "
                    "if it was stopped before its first checkpoint (OUT/train_config.json); --set may change only "
-                   "train.max_steps, train.max_time, train.device, data.root and data.workers")
+                   "the fields in aonet.training.RUNTIME_FIELDS (step and time budget, device, data.root, "
+                   "data.workers, train.tensorboard, train.n_render, train.keep_freed_memory)")
     p.add_argument("--max-steps", type=non_negative_int, help="stop after this many optimizer steps in total")
     p.add_argument("--max-time", type=positive_float, help="stop after this many seconds of this invocation")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",

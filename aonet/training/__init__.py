@@ -1,6 +1,6 @@
 """Training: `train(cfg, out_dir) -> run_dir`, resumable bit for bit, single process or DDP (`torchrun`).
 
-Loss (Mescheder et al., CVPR 2019; im2mesh `onet/training.py`): binary cross-entropy on the occupancy logits,
+Loss (Mescheder et al., CVPR 2019; im2mesh `onet/training.py`, `compute_loss`): binary cross-entropy on the occupancy logits,
 summed over the T sampled points of a shape and averaged over the batch. Data order and sampling are a pure
 function of (seed, step), so a resumed run rebuilds exactly the batches an uninterrupted run would see, and
 `train.batch_size` is the *global* batch: under DDP each of W ranks loads 1/W of it, gradients are averaged and

@@ -443,6 +443,11 @@ def train(
     Every setting that shapes the run is a field of `cfg` and recorded in train_config.json (memory format,
     BatchNorm synchronisation, TensorBoard, the allocator setting, LR schedule, gradient clipping).
 
+    Best checkpoint: model.safetensors holds the weights of the validation with the best finite
+    `train.select_metric`. A validation whose metric is undefined (val IoU NaN: every shape's prediction and
+    ground truth empty) or not finite is logged but never the best; if no validation of the run was usable (or
+    the val split is empty), model.safetensors holds the final weights and summary.json's "best" is None.
+
     Args:
         cfg: the full Config (model, data, train). `train.batch_size` is the global batch.
         out_dir: the run directory. Without `resume` it must not already hold a checkpoint.
