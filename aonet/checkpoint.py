@@ -198,7 +198,7 @@ def load_model(path: str | os.PathLike, device: str | torch.device | None = None
 def build_loaded_model(cfg: ModelConfig, state: dict[str, torch.Tensor], *, name: str = "weights"):
     """An OccupancyNetwork of `cfg` holding exactly `state`, without initialising weights that `state` replaces.
 
-    The modules are built on the meta device (no memory, no random init: ~0.3 s saved for the full-size model),
+    The modules are built on the meta device (no memory, no random init of weights that loading replaces),
     the loaded tensors are assigned in place of the meta ones (`load_state_dict(assign=True)`, strict), and the
     non-persistent buffers (the encoder's ImageNet mean/std) are recreated. Same state dict and outputs as
     `build_model(cfg)` followed by `load_state_dict(state)` (tests/test_threads.py checks it).

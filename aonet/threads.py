@@ -3,10 +3,9 @@
 Cause (measured, BENCHMARKS.md "Contention"): torch's CPU kernels run in libgomp (GNU OpenMP) parallel regions, and
 after each region libgomp's worker threads spin for GOMP_SPINCOUNT iterations (default 300,000) before they sleep.
 aonet runs thousands of short regions (4,096-point decoder chunks x layers), so while another process holds a core
-the spinning workers fight it and every region waits for a descheduled thread (the decoder on 100k points: 1.5 s
-alone, 5.5 s beside one busy loop). A shorter spin (GOMP_SPINCOUNT=10,000, OMP_WAIT_POLICY=PASSIVE) looked best on a
-loaded machine but, measured on a quiet one, made every idle path up to 2.1x slower (sleeping workers are woken
-through the kernel at every region). So the spin stays at libgomp's own value, pinned explicitly, and the thread
+the spinning workers fight it and every region waits for a descheduled thread. A shorter spin
+(GOMP_SPINCOUNT=10,000, OMP_WAIT_POLICY=PASSIVE) helps on a loaded machine but slows every idle path (sleeping
+workers are woken through the kernel at every region). So the spin stays at libgomp's own value, pinned explicitly, and the thread
 count does the work: with one thread there are no worker threads to spin. Two levers, acting at different times:
 
 1. `configure_environment()` — before torch loads (libgomp reads its variables once, when it is loaded): sets
@@ -16,7 +15,7 @@ count does the work: with one thread there are no worker threads to spin. Two le
 2. `adapt()` — at operation boundaries (each reconstruction batch, each training step): the torch thread count
    follows the cores other processes left free over the last interval, from /proc/stat (all CPUs' busy time) minus
    this process's own CPU time, divided by the wall time. Lowered at once, raised only after two agreeing samples
-   (hysteresis), sampled at most every 0.25 s (one /proc read, ~20 us). Linux only; elsewhere the count is fixed.
+   (hysteresis), sampled at most every 0.25 s (one /proc read). Linux only; elsewhere the count is fixed.
 
 Explicit settings always win and freeze the count: `--threads N` / `set_threads(n)`, OMP_NUM_THREADS, a torch thread
 count that differs from OpenMP's default when aonet first looks, or a later `torch.set_num_threads` call by the user

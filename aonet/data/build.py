@@ -1,4 +1,4 @@
-"""Mesh folder -> ONet's preprocessed ShapeNet layout, pip-only (see REFERENCE §5 for the layout).
+"""Mesh folder -> ONet's preprocessed ShapeNet layout, pip-only (the layout is ONet's released data: im2mesh `data/core.py`, `data/fields.py`).
 
 Per shape: normalise (bbox centre to the origin, longest extent to 1), write ``model.off``; ``points.npz``
 (uniform points in [-0.55, 0.55]^3 labelled by a fast-winding-number inside test, which is right for open and

@@ -1,6 +1,7 @@
 """Dataset over ONet's preprocessed ShapeNet layout (the public release, or what `aonet build-data` writes).
 
-Layout (REFERENCE §5): ``<root>/<synset>/<model>/{points.npz, pointcloud.npz, img_choy2016/}`` with split lists
+Layout (ONet's released data, as im2mesh's `data/core.py` `Shapes3dDataset` and `data/fields.py` read it):
+``<root>/<synset>/<model>/{points.npz, pointcloud.npz, img_choy2016/}`` with split lists
 ``<root>/<synset>/{train,val,test}.lst``. Per-item randomness (view, point subsample, float16 jitter) comes from
 ``np.random.default_rng([seed, epoch, idx])``, so an item depends only on (seed, epoch, idx), never on the
 DataLoader's worker count or order; call `set_epoch` once per epoch.
