@@ -24,6 +24,7 @@ test-slow: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check aonet tests benchmarks
+	$(VENV)/bin/ruff format --check aonet tests benchmarks
 
 clean:
 	rm -rf $(VENV) quickstart .pytest_cache

@@ -28,7 +28,9 @@ _EXPORTS = {
 
 __all__ = list(_EXPORTS)
 
-if "torch" not in __import__("sys").modules:  # the OpenMP wait policy must be in the environment before torch loads
+if (
+    "torch" not in __import__("sys").modules
+):  # the OpenMP wait policy must be in the environment before torch loads
     from aonet import threads as _threads
 
     _threads.configure_process()

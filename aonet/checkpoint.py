@@ -119,8 +119,10 @@ def _check_config_file(weights: Path, embedded: Config) -> None:
     try:
         edited = config_to_dict(config_from_dict(json.loads(cfg_file.read_text())))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise AonetError(f"{cfg_file}: not valid JSON ({exc}); {weights.name} holds the run's config, so the "
-                         f"file can be deleted or restored") from None
+        raise AonetError(
+            f"{cfg_file}: not valid JSON ({exc}); {weights.name} holds the run's config, so the "
+            f"file can be deleted or restored"
+        ) from None
     except AonetError as exc:
         raise AonetError(f"{cfg_file}: {exc}") from None
 

@@ -56,7 +56,9 @@ def _strata_of(a: np.ndarray, b: np.ndarray, strata: Sequence[Any] | None) -> li
     """Differences a - b per stratum (sorted stratum order), NaN pairs dropped, empty strata left out."""
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 1:
-        raise AonetError(f"paired_difference: a and b must be 1-D of equal length, got {a.shape} and {b.shape}")
+        raise AonetError(
+            f"paired_difference: a and b must be 1-D of equal length, got {a.shape} and {b.shape}"
+        )
     labels = np.zeros(len(a), dtype=np.int64) if strata is None else np.asarray(strata)
     if len(labels) != len(a):
         raise AonetError(f"paired_difference: {len(labels)} strata labels for {len(a)} pairs")
@@ -90,8 +92,10 @@ def paired_difference(
         AonetError: mismatched lengths, no pair without NaN, confidence outside (0, 1), n_resamples < 1.
     """
     if not 0 < confidence < 1 or n_resamples < 1:
-        raise AonetError(f"paired_difference: need 0 < confidence < 1 and n_resamples >= 1, got {confidence}, "
-                         f"{n_resamples}")
+        raise AonetError(
+            f"paired_difference: need 0 < confidence < 1 and n_resamples >= 1, got {confidence}, "
+            f"{n_resamples}"
+        )
     groups = _strata_of(np.asarray(a), np.asarray(b), strata)
     if not groups:
         raise AonetError("paired_difference: no pair of finite scores to compare")
@@ -131,14 +135,17 @@ def paired_rows(
         AonetError: the two row sets cover different shapes (a paired comparison needs the same ones), or a row
             lacks `metric`.
     """
+
     def index(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str], dict[str, Any]]:
         return {(str(r["synset"]), str(r["model"])): r for r in rows}
 
     first, second = index(rows_a), index(rows_b)
     if set(first) != set(second):
         only = sorted(set(first) ^ set(second))
-        raise AonetError(f"paired comparison: the evaluations cover different shapes ({len(only)} in one only, "
-                         f"e.g. {'/'.join(only[0])}); score both on the same split, categories and limit")
+        raise AonetError(
+            f"paired comparison: the evaluations cover different shapes ({len(only)} in one only, "
+            f"e.g. {'/'.join(only[0])}); score both on the same split, categories and limit"
+        )
     keys = list(first)
     try:
         a = np.array([float(first[k][metric]) for k in keys])

@@ -235,10 +235,16 @@ def validate_config(cfg: Config | ModelConfig | DataConfig | TrainConfig, where:
     section = {ModelConfig: "model", DataConfig: "data", TrainConfig: "train"}[type(cfg)]
     hints = typing.get_type_hints(type(cfg))
     rules = [(f.name, RANGES.get(f"{section}.{f.name}")) for f in dataclasses.fields(cfg)]
-    rules.sort(key=lambda item: item[1] is not None and item[1].depends_on_others())  # bounds on other fields last
+    rules.sort(
+        key=lambda item: item[1] is not None and item[1].depends_on_others()
+    )  # bounds on other fields last
     for name, rule in rules:
         value = getattr(cfg, name)
-        problem = _choice_problem(value, hints[name]) if rule is None else _range_problem(value, hints[name], rule, cfg)
+        problem = (
+            _choice_problem(value, hints[name])
+            if rule is None
+            else _range_problem(value, hints[name], rule, cfg)
+        )
         if problem:
             key = f"{where}.{section}.{name}" if where else f"{section}.{name}"
             raise AonetError(f"{key} = {_show(value)}: must be {problem}")
@@ -355,7 +361,9 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         return _coerce_optional(value, typing.get_args(hint), where)
     if origin is Literal:
         if value not in typing.get_args(hint):
-            raise AonetError(f"{where}: {value!r} is not one of {', '.join(map(repr, typing.get_args(hint)))}")
+            raise AonetError(
+                f"{where}: {value!r} is not one of {', '.join(map(repr, typing.get_args(hint)))}"
+            )
         return value
     if origin is tuple:
         return _coerce_tuple(value, typing.get_args(hint), where)
@@ -369,7 +377,9 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
 
 def _coerce_optional(value: Any, args: tuple[Any, ...], where: str) -> Any:
     """`X | None`: None, "none", "null" or "" give None; anything else is read as the first other type."""
-    if type(None) in args and (value is None or (isinstance(value, str) and value.lower() in ("none", "null", ""))):
+    if type(None) in args and (
+        value is None or (isinstance(value, str) and value.lower() in ("none", "null", ""))
+    ):
         return None
     return _coerce(value, next(a for a in args if a is not type(None)), where)
 
@@ -409,7 +419,9 @@ def _fill(cls: type, data: dict[str, Any], where: str) -> Any:
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - known
     if unknown:
-        raise AonetError(f"{where}: unknown field(s) {', '.join(sorted(unknown))}; known: {', '.join(sorted(known))}")
+        raise AonetError(
+            f"{where}: unknown field(s) {', '.join(sorted(unknown))}; known: {', '.join(sorted(known))}"
+        )
     kwargs = {}
     for name, value in data.items():
         hint = hints[name]
@@ -461,4 +473,3 @@ def apply_overrides(cfg: Config, overrides: Iterable[str]) -> Config:
         setattr(section, field_name, _coerce(raw.strip(), hints[field_name], key))
     validate_config(cfg)
     return cfg
-

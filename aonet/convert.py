@@ -71,7 +71,12 @@ def onet_to_aonet_state(onet_state: dict[str, torch.Tensor]) -> dict[str, torch.
     """Rename ONet keys and drop the trailing kernel dimension of Conv1d(k=1) weights."""
     out = {}
     for key, value in onet_state.items():
-        if isinstance(value, torch.Tensor) and key.startswith("decoder.") and value.ndim == 3 and value.shape[-1] == 1:
+        if (
+            isinstance(value, torch.Tensor)
+            and key.startswith("decoder.")
+            and value.ndim == 3
+            and value.shape[-1] == 1
+        ):
             value = value[..., 0]
         out[_map_key(key)] = value
     return out
@@ -116,7 +121,9 @@ def _damage(path: Path) -> str | None:
                 for _ in range(4):
                     for _op in pickletools.genops(f):
                         pass
-        except Exception as exc:  # ValueError("pickle exhausted before seeing STOP"), truncated arguments, ...
+        except (
+            Exception
+        ) as exc:  # ValueError("pickle exhausted before seeing STOP"), truncated arguments, ...
             return f"its pickled header ends early at byte {f.tell()} of {path.stat().st_size} ({exc})"
     return None
 
@@ -148,7 +155,9 @@ def read_onet_checkpoint(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     except Exception as exc:
         damage = _damage(path)
         reason = damage if damage is not None else f"{type(exc).__name__}: {_first_line(exc)}"
-        raise AonetError(f"{path}: truncated or corrupt file, not a readable PyTorch checkpoint ({reason})") from None
+        raise AonetError(
+            f"{path}: truncated or corrupt file, not a readable PyTorch checkpoint ({reason})"
+        ) from None
     state = obj.get("model", obj) if isinstance(obj, dict) else None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise AonetError(f"{path}: expected {{'model': state_dict}} of tensors (an ONet checkpoint)")
@@ -179,11 +188,17 @@ def convert_onet(path: str | os.PathLike, out_dir: str | os.PathLike):
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     if missing or unexpected:
-        lines = [f"{path}: does not match the ONet image model ({len(missing)} missing, {len(unexpected)} unexpected keys)"]
+        lines = [
+            f"{path}: does not match the ONet image model ({len(missing)} missing, {len(unexpected)} unexpected keys)"
+        ]
         lines += [f"  missing: {k}" for k in missing[:20]] + (["  ..."] if len(missing) > 20 else [])
         lines += [f"  unexpected: {k}" for k in unexpected[:20]] + (["  ..."] if len(unexpected) > 20 else [])
         raise AonetError("\n".join(lines))
-    bad = [f"  {k}: {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in expected.items() if state[k].shape != v.shape]
+    bad = [
+        f"  {k}: {tuple(state[k].shape)} vs {tuple(v.shape)}"
+        for k, v in expected.items()
+        if state[k].shape != v.shape
+    ]
     if bad:
         raise AonetError(f"{path}: shape mismatch:\n" + "\n".join(bad))
     model.load_state_dict(state, strict=True)
@@ -206,8 +221,10 @@ def onet_incompatibility(config) -> str | None:
     if config.decoder_norm != "cbn":
         return f"its decoder uses {config.decoder_norm!r} normalisation; ONet's DecoderCBatchNorm uses batch norm (cbn)"
     if config.encoder_width != 64 or tuple(config.encoder_blocks) != (2, 2, 2, 2):
-        return (f"its encoder is not ResNet-18 (width {config.encoder_width}, blocks "
-                f"{tuple(config.encoder_blocks)}; ONet's is width 64, blocks (2, 2, 2, 2))")
+        return (
+            f"its encoder is not ResNet-18 (width {config.encoder_width}, blocks "
+            f"{tuple(config.encoder_blocks)}; ONet's is width 64, blocks (2, 2, 2, 2))"
+        )
     if config.n_blocks != 5:
         return f"its decoder has {config.n_blocks} blocks; ONet's DecoderCBatchNorm has 5"
     return None
@@ -241,7 +258,9 @@ def export_onet(run: str | os.PathLike, out_path: str | os.PathLike) -> dict[str
         raise AonetError(f"{run}: cannot export to ONet: {reason}")
     out_path = Path(out_path)
     if out_path.is_dir():
-        raise AonetError(f"{out_path}: is a folder; give the .pt file to write (e.g. {out_path}/model_best.pt)")
+        raise AonetError(
+            f"{out_path}: is a folder; give the .pt file to write (e.g. {out_path}/model_best.pt)"
+        )
     state = aonet_to_onet_state(model.state_dict())
     buffer = io.BytesIO()
     torch.save({"model": state}, buffer)

@@ -47,8 +47,11 @@ VOTE_FIELDS = ["time", "session", "pair", "left", "right", "choice"]
 # ------------------------------------------------------------------------------------------------- helpers
 
 
-def example_images(folder: str | os.PathLike, categories: tuple[str, ...] = ("chair", "airplane", "lamp", "car"),
-                   img_size: int = 137) -> list[Path]:
+def example_images(
+    folder: str | os.PathLike,
+    categories: tuple[str, ...] = ("chair", "airplane", "lamp", "car"),
+    img_size: int = 137,
+) -> list[Path]:
     """Write one Choy-style render per category of the synthetic set (white background) and return the paths.
 
     Deterministic; reuses files already there.
@@ -83,7 +86,9 @@ def heat_overlay(image: np.ndarray, heat: np.ndarray, alpha: float = 0.55) -> np
     Returns:
         (H, W, 3) uint8: the image blended with a black-red-yellow-white colour ramp of `heat`.
     """
-    ramp = np.stack([np.clip(3 * heat, 0, 1), np.clip(3 * heat - 1, 0, 1), np.clip(3 * heat - 2, 0, 1)], axis=-1)
+    ramp = np.stack(
+        [np.clip(3 * heat, 0, 1), np.clip(3 * heat - 1, 0, 1), np.clip(3 * heat - 2, 0, 1)], axis=-1
+    )
     weight = alpha * (0.35 + 0.65 * heat[..., None])
     return (255 * np.clip((1 - weight) * image + weight * ramp, 0, 1) + 0.5).astype(np.uint8)
 
@@ -108,8 +113,10 @@ def attention_overlay(model: Any, image: Any) -> np.ndarray | None:
     if len(encoder.attention) == 0:
         return None
     captured: dict[str, torch.Tensor] = {}
-    hooks = [block.register_forward_pre_hook(lambda _m, args, key=key: captured.__setitem__(key, args[0]))
-             for key, block in encoder.attention.items()]
+    hooks = [
+        block.register_forward_pre_hook(lambda _m, args, key=key: captured.__setitem__(key, args[0]))
+        for key, block in encoder.attention.items()
+    ]
     device = next(model.parameters()).device
     try:
         with torch.inference_mode():
@@ -120,7 +127,9 @@ def attention_overlay(model: Any, image: Any) -> np.ndarray | None:
                 received = block.attention_map(z)[0].mean(dim=0)  # (N,)
                 h, w = z.shape[-2:]
                 heat = received.view(1, 1, h, w).float()
-                heat = torch.nn.functional.interpolate(heat, size=image.shape[-2:], mode="bilinear", align_corners=False)
+                heat = torch.nn.functional.interpolate(
+                    heat, size=image.shape[-2:], mode="bilinear", align_corners=False
+                )
                 heat = heat[0, 0]
                 heat = (heat - heat.min()) / (heat.max() - heat.min() + 1e-12)
                 panels.append(heat_overlay(image.permute(1, 2, 0).cpu().numpy(), heat.cpu().numpy()))
@@ -141,11 +150,16 @@ def details_markdown(result: Any, label: str, rec: Any) -> str:
     elif route.reason == "override":
         lines.append(f"- category chosen by hand: {rec.category_name(route.model)}")
     t = result.timings
-    stages = " · ".join(f"{k} {t[k] * 1000:.0f} ms" for k in ("prepare", "route", "encode", "field", "marching_cubes",
-                                                               "simplify") if t.get(k))
+    stages = " · ".join(
+        f"{k} {t[k] * 1000:.0f} ms"
+        for k in ("prepare", "route", "encode", "field", "marching_cubes", "simplify")
+        if t.get(k)
+    )
     lines.append(f"- time {t['total']:.2f} s: {stages}")
-    lines.append(f"- points evaluated: {result.stats.get('points_evaluated', 0):,}; framing: {result.info.background}"
-                 + "".join(f"; {n}" for n in result.info.notes))
+    lines.append(
+        f"- points evaluated: {result.stats.get('points_evaluated', 0):,}; framing: {result.info.background}"
+        + "".join(f"; {n}" for n in result.info.notes)
+    )
     return "\n".join(lines)
 
 
@@ -208,11 +222,18 @@ class ResultFiles:
     def __init__(self, folder: Path, keep: int, *, keep_seconds: float = 60.0, own_folder: bool):
         if keep < 1 or keep_seconds < 0:
             raise ValueError(f"need keep >= 1 and keep_seconds >= 0, got {keep}, {keep_seconds}")
-        self.folder, self.keep, self.keep_seconds, self.own_folder = Path(folder), keep, keep_seconds, own_folder
+        self.folder, self.keep, self.keep_seconds, self.own_folder = (
+            Path(folder),
+            keep,
+            keep_seconds,
+            own_folder,
+        )
         self.folder.mkdir(parents=True, exist_ok=True)
         self.publish: Callable[[Path], Path] = lambda path: path
         self._lock = threading.Lock()
-        self._results: collections.deque[tuple[float, list[Path]]] = collections.deque()  # (time, files), oldest 1st
+        self._results: collections.deque[tuple[float, list[Path]]] = (
+            collections.deque()
+        )  # (time, files), oldest 1st
         self._pinned: list[Path] = []
 
     def path(self, tag: str, suffix: str) -> Path:
@@ -305,11 +326,20 @@ class Reconstructions:
         max_upload_mb: uploads larger than this are refused.
     """
 
-    def __init__(self, reconstructor: Any, compare: Any | None, labels: tuple[str, str | None],
-                 results: ResultFiles, *, max_upload_mb: float):
+    def __init__(
+        self,
+        reconstructor: Any,
+        compare: Any | None,
+        labels: tuple[str, str | None],
+        results: ResultFiles,
+        *,
+        max_upload_mb: float,
+    ):
         self.reconstructor, self.compare, self.labels = reconstructor, compare, labels
         self.results, self.max_upload_mb = results, max_upload_mb
-        self.lock = threading.Lock()  # one reconstruction per model at a time (torch threads are shared anyway)
+        self.lock = (
+            threading.Lock()
+        )  # one reconstruction per model at a time (torch threads are shared anyway)
 
     def run_one(self, rec: Any, image: str, category: str | None, tag: str) -> tuple[Any, Path, Path]:
         """Reconstruct and write the viewer (.glb) and download (.obj) meshes into the work folder."""
@@ -318,7 +348,9 @@ class Reconstructions:
         with self.lock:
             result = rec.run(image, category=category, name=Path(image).name)
         if len(result.mesh.faces) == 0:
-            raise AonetError(f"{tag}: the predicted mesh is empty at threshold {rec.threshold_for(result.route.model)}")
+            raise AonetError(
+                f"{tag}: the predicted mesh is empty at threshold {rec.threshold_for(result.route.model)}"
+            )
         view = export_mesh(result.mesh, self.results.path(tag, ".glb"))
         try:
             download = export_mesh(result.mesh, self.results.path(tag, ".obj"))
@@ -356,8 +388,9 @@ class Reconstructions:
             for path in written:
                 path.unlink(missing_ok=True)
 
-    def _reconstruct_files(self, image: str, category: str | None,
-                           written: list[Path]) -> tuple[list[Path | None], str]:
+    def _reconstruct_files(
+        self, image: str, category: str | None, written: list[Path]
+    ) -> tuple[list[Path | None], str]:
         """Run both models; returns the six result files (see `reconstruct`) and the details markdown. Every file
         written is appended to `written` at once (the caller deletes them if the request fails)."""
         label_a, label_b = self.labels
@@ -392,7 +425,9 @@ class Reconstructions:
             return None
         try:
             _check_upload_size(image, self.max_upload_mb)
-            rgba, _, _ = open_image(image, name=Path(image).name, first_frame=self.reconstructor.image.first_frame)
+            rgba, _, _ = open_image(
+                image, name=Path(image).name, first_frame=self.reconstructor.image.first_frame
+            )
         except FileNotFoundError as exc:
             raise AonetError(str(exc)) from None
         rgba.thumbnail((512, 512))
@@ -421,8 +456,13 @@ class UserStudy:
         mesh: (label, image) -> the viewer mesh of that model for that image; called once per pair, then cached.
     """
 
-    def __init__(self, pairs: list[str], labels: tuple[str, str | None], votes: VoteBook,
-                 mesh: Callable[[str, str], str]):
+    def __init__(
+        self,
+        pairs: list[str],
+        labels: tuple[str, str | None],
+        votes: VoteBook,
+        mesh: Callable[[str, str], str],
+    ):
         self.pairs, self.labels, self.votes, self._make_mesh = list(pairs), labels, votes, mesh
         self._meshes: dict[tuple[str, str], str] = {}
 
@@ -444,7 +484,13 @@ class UserStudy:
         voted = set(state.get("voted", []))
         remaining = [p for p in self.pairs if p not in voted]
         if self.labels[1] is None:
-            return None, None, None, "The user study needs two models: start the demo with `--compare RUN`.", state
+            return (
+                None,
+                None,
+                None,
+                "The user study needs two models: start the demo with `--compare RUN`.",
+                state,
+            )
         if not remaining:
             state["current"] = None
             return None, None, None, f"You have voted on all {len(self.pairs)} pairs — thank you!", state
@@ -457,7 +503,9 @@ class UserStudy:
         status = f"Pair {len(voted) + 1} of {len(self.pairs)}. {QUESTION}"
         return pair, left_mesh, right_mesh, status, state
 
-    def vote(self, side: str, state: dict | None) -> tuple[str | None, str | None, str | None, str, dict, str]:
+    def vote(
+        self, side: str, state: dict | None
+    ) -> tuple[str | None, str | None, str | None, str, dict, str]:
         """Record a vote for "left" or "right" on the current pair; -> `next_pair`'s outputs and the tally.
 
         Raises:
@@ -529,16 +577,27 @@ def build_demo(
         raise AonetError(f"concurrency must be at least 1, got {concurrency}")
     if keep_results < 1:
         raise AonetError(f"keep_results must be at least 1, got {keep_results}")
-    if examples is not None and not isinstance(examples, (list, tuple)):  # a bad folder fails before any is made
+    if examples is not None and not isinstance(
+        examples, (list, tuple)
+    ):  # a bad folder fails before any is made
         examples = sorted(p for p in Path(examples).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     work = Path(work_dir) if work_dir is not None else Path(tempfile.mkdtemp(prefix="aonet-demo-"))
     results = ResultFiles(work, keep_results, keep_seconds=keep_seconds, own_folder=work_dir is None)
     if work_dir is None:
         atexit.register(results.close)  # if the process ends without close_demo
     try:
-        demo = _build_app(reconstructor, compare=compare, labels=labels, examples=examples, votes_path=votes_path,
-                          concurrency=concurrency, max_upload_mb=max_upload_mb, work=work, results=results,
-                          cache_max_age_s=cache_max_age_s)
+        demo = _build_app(
+            reconstructor,
+            compare=compare,
+            labels=labels,
+            examples=examples,
+            votes_path=votes_path,
+            concurrency=concurrency,
+            max_upload_mb=max_upload_mb,
+            work=work,
+            results=results,
+            cache_max_age_s=cache_max_age_s,
+        )
     except BaseException:
         results.close()
         raise
@@ -592,9 +651,19 @@ def _warm_up(recs: tuple[Any, ...], example_paths: list[Path]) -> None:
                 log.warning("warm-up on %s failed: %s", example_paths[0].name, exc)
 
 
-def _build_app(reconstructor: Any, *, compare: Any | None, labels: tuple[str | None, str | None],
-               examples: list | None, votes_path: str | os.PathLike, concurrency: int, max_upload_mb: float,
-               work: Path, results: ResultFiles, cache_max_age_s: int):
+def _build_app(
+    reconstructor: Any,
+    *,
+    compare: Any | None,
+    labels: tuple[str | None, str | None],
+    examples: list | None,
+    votes_path: str | os.PathLike,
+    concurrency: int,
+    max_upload_mb: float,
+    work: Path,
+    results: ResultFiles,
+    cache_max_age_s: int,
+):
     """The body of `build_demo` (see there), once the arguments are checked and the work folder exists: the
     page's components and their callbacks (the handlers are `Reconstructions` and `UserStudy`)."""
     os.environ.setdefault("GRADIO_ANALYTICS_ENABLED", "False")
@@ -602,23 +671,32 @@ def _build_app(reconstructor: Any, *, compare: Any | None, labels: tuple[str | N
 
     from aonet import threads
 
-    threads.split_cores(concurrency)  # concurrent requests share the cores (each runs torch's intra-op threads)
+    threads.split_cores(
+        concurrency
+    )  # concurrent requests share the cores (each runs torch's intra-op threads)
     names = demo_labels(labels, compare)
     example_paths = _example_paths(examples, work)
     _warm_up((reconstructor, compare), example_paths)
     handlers = Reconstructions(reconstructor, compare, names, results, max_upload_mb=max_upload_mb)
     votes = VoteBook(Path(votes_path))
     study = UserStudy([str(p) for p in example_paths], names, votes, handlers.study_mesh)
-    with gr.Blocks(title="aonet: attention Occupancy Networks", analytics_enabled=False,
-                   delete_cache=(max(1, cache_max_age_s // 10), cache_max_age_s)) as demo:
-        gr.Markdown("## aonet — single-image 3D reconstruction (attention-based Occupancy Networks)\n"
-                    "Upload a photo of one object (ideally on a plain background) or pick an example.")
+    with gr.Blocks(
+        title="aonet: attention Occupancy Networks",
+        analytics_enabled=False,
+        delete_cache=(max(1, cache_max_age_s // 10), cache_max_age_s),
+    ) as demo:
+        gr.Markdown(
+            "## aonet — single-image 3D reconstruction (attention-based Occupancy Networks)\n"
+            "Upload a photo of one object (ideally on a plain background) or pick an example."
+        )
         with gr.Tab("Reconstruct"):
             view_a = _reconstruct_tab(gr, handlers, example_paths, concurrency)
         with gr.Tab("User study"):
             _study_tab(gr, study)
-    move = getattr(view_a, "move_resource_to_block_cache", None)  # Gradio's own copy step, done here so that the
-    if move is not None:                                            # work folder's copy can be deleted at once
+    move = getattr(
+        view_a, "move_resource_to_block_cache", None
+    )  # Gradio's own copy step, done here so that the
+    if move is not None:  # work folder's copy can be deleted at once
         results.publish = lambda path: Path(move(str(path)) or path)
     demo.queue(default_concurrency_limit=concurrency, max_size=64)
     return demo
@@ -633,11 +711,19 @@ def _reconstruct_tab(gr: Any, handlers: Reconstructions, example_paths: list[Pat
         with gr.Column(scale=1):
             # a File, not an Image, input: every upload reaches aonet.images unmodified, so broken files get
             # aonet's per-file message instead of a Pillow traceback inside Gradio's preprocessing
-            image = gr.File(label="Photo (PNG, JPEG, WebP, TIFF, GIF, BMP)", file_types=["image"],
-                            type="filepath", height=90)
+            image = gr.File(
+                label="Photo (PNG, JPEG, WebP, TIFF, GIF, BMP)",
+                file_types=["image"],
+                type="filepath",
+                height=90,
+            )
             preview = gr.Image(label="Upload", interactive=False, height=220)
-            category = gr.Dropdown(category_choices, value="auto", label="Category (router when auto)",
-                                   visible=len(category_choices) > 1)
+            category = gr.Dropdown(
+                category_choices,
+                value="auto",
+                label="Category (router when auto)",
+                visible=len(category_choices) > 1,
+            )
             button = gr.Button("Reconstruct", variant="primary")
             if example_paths:
                 gr.Examples([[str(p)] for p in example_paths], inputs=[image], label="Examples")
@@ -646,16 +732,22 @@ def _reconstruct_tab(gr: Any, handlers: Reconstructions, example_paths: list[Pat
         with gr.Column(scale=2):
             with gr.Row():
                 view_a = gr.Model3D(label=label_a, height=380, clear_color=(1, 1, 1, 1))
-                view_b = gr.Model3D(label=label_b or "", height=380, clear_color=(1, 1, 1, 1),
-                                    visible=compare is not None)
+                view_b = gr.Model3D(
+                    label=label_b or "", height=380, clear_color=(1, 1, 1, 1), visible=compare is not None
+                )
             with gr.Row():
                 file_a = gr.File(label=f"Download ({label_a})")
                 file_b = gr.File(label=f"Download ({label_b})", visible=compare is not None)
             details = gr.Markdown()
     image.change(_page_errors(handlers.show_upload), inputs=[image], outputs=[preview], api_name="preview")
-    button.click(_page_errors(handlers.reconstruct), inputs=[image, category],
-                 outputs=[view_a, file_a, view_b, file_b, framed, overlay, details], api_name="reconstruct",
-                 concurrency_limit=concurrency, concurrency_id="reconstruct")
+    button.click(
+        _page_errors(handlers.reconstruct),
+        inputs=[image, category],
+        outputs=[view_a, file_a, view_b, file_b, framed, overlay, details],
+        api_name="reconstruct",
+        concurrency_limit=concurrency,
+        concurrency_id="reconstruct",
+    )
     return view_a
 
 
@@ -674,11 +766,21 @@ def _study_tab(gr: Any, study: UserStudy) -> None:
         right_button = gr.Button("Right is more accurate", variant="primary")
     tally = gr.Markdown(study.votes.tally_markdown())
     pair_outputs = [study_image, left, right, status, state]
-    next_button.click(_page_errors(study.next_pair), inputs=[state], outputs=pair_outputs, api_name="next_pair",
-                      concurrency_id="reconstruct")
+    next_button.click(
+        _page_errors(study.next_pair),
+        inputs=[state],
+        outputs=pair_outputs,
+        api_name="next_pair",
+        concurrency_id="reconstruct",
+    )
     for btn, fn in ((left_button, study.vote_left), (right_button, study.vote_right)):
-        btn.click(_page_errors(fn), inputs=[state], outputs=[*pair_outputs, tally], concurrency_id="reconstruct",
-                  api_name=fn.__name__)
+        btn.click(
+            _page_errors(fn),
+            inputs=[state],
+            outputs=[*pair_outputs, tally],
+            concurrency_id="reconstruct",
+            api_name=fn.__name__,
+        )
 
 
 def close_demo(demo: Any) -> None:
@@ -701,15 +803,24 @@ def _check_port(host: str, port: int) -> None:
         raise OSError(errno.EADDRNOTAVAIL, f"unknown host ({exc})", f"{host}:{port}") from None
     family, kind, proto, _, address = infos[0]
     with socket.socket(family, kind, proto) as probe:
-        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server will: TIME_WAIT is no problem
+        probe.setsockopt(
+            socket.SOL_SOCKET, socket.SO_REUSEADDR, 1
+        )  # as the server will: TIME_WAIT is no problem
         try:
             probe.bind(address)
         except OSError as exc:
             raise OSError(exc.errno, exc.strerror, f"{host}:{port}") from None
 
 
-def launch(demo: Any, *, host: str = "127.0.0.1", port: int | None = 7860, share: bool = False,
-           max_upload_mb: float = 20.0, block: bool = True) -> str:
+def launch(
+    demo: Any,
+    *,
+    host: str = "127.0.0.1",
+    port: int | None = 7860,
+    share: bool = False,
+    max_upload_mb: float = 20.0,
+    block: bool = True,
+) -> str:
     """Serve a demo from `build_demo`; returns the local URL (when block=False, the server runs in a thread).
 
     With block=True it serves until Ctrl-C or SIGTERM, then deletes the demo's files. If the server cannot start
@@ -723,10 +834,16 @@ def launch(demo: Any, *, host: str = "127.0.0.1", port: int | None = 7860, share
         if port is not None:
             _check_port(host, port)
         try:
-            _, url, _ = demo.launch(server_name=host, server_port=port, share=share,
-                                    max_file_size=f"{max_upload_mb:g}mb", show_error=True,
-                                    prevent_thread_lock=True, quiet=not block,
-                                    allowed_paths=[str(getattr(demo, "aonet_work_dir", tempfile.gettempdir()))])
+            _, url, _ = demo.launch(
+                server_name=host,
+                server_port=port,
+                share=share,
+                max_file_size=f"{max_upload_mb:g}mb",
+                show_error=True,
+                prevent_thread_lock=True,
+                quiet=not block,
+                allowed_paths=[str(getattr(demo, "aonet_work_dir", tempfile.gettempdir()))],
+            )
         except OSError as exc:
             if exc.errno is None:  # Gradio's "Cannot find empty port in range": someone took it meanwhile
                 raise OSError(errno.EADDRINUSE, "address already in use", f"{host}:{port}") from exc
@@ -747,7 +864,9 @@ def _serve_until_stopped(demo: Any) -> None:
     def stop(signum: int, _frame: Any) -> None:
         raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGTERM, stop) if threading.current_thread() is threading.main_thread() else None
+    previous = (
+        signal.signal(signal.SIGTERM, stop) if threading.current_thread() is threading.main_thread() else None
+    )
     try:
         while demo.is_running:
             time.sleep(0.2)

@@ -39,9 +39,13 @@ def select_device(device: str | torch.device | None = None) -> torch.device:
     except (RuntimeError, TypeError) as exc:
         raise AonetError(f"unknown device {device!r} ({exc})") from None
     if chosen.type == "cuda" and not torch.cuda.is_available():
-        raise AonetError(f"device {device!r} requested but CUDA is not available (use --device cpu explicitly)")
+        raise AonetError(
+            f"device {device!r} requested but CUDA is not available (use --device cpu explicitly)"
+        )
     if chosen.type == "cuda" and chosen.index is not None and chosen.index >= torch.cuda.device_count():
-        raise AonetError(f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+        raise AonetError(
+            f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist"
+        )
     if chosen.type == "mps" and not mps_available():
         raise AonetError(f"device {device!r} requested but MPS is not available")
     log.info("aonet: using device %s (requested)", chosen)
@@ -63,7 +67,9 @@ def fast_bf16(device: torch.device | str) -> bool:
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
     if device.type == "cpu":
-        amx = getattr(torch.cpu, "_is_amx_tile_supported", None)  # private in torch 2.x; absent -> assume no AMX
+        amx = getattr(
+            torch.cpu, "_is_amx_tile_supported", None
+        )  # private in torch 2.x; absent -> assume no AMX
         return bool(amx is not None and amx())
     return False
 

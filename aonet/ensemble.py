@@ -63,7 +63,9 @@ def _read(manifest: str | os.PathLike | dict[str, Any]) -> tuple[dict[str, Any],
         raise AonetError(f"{source}: expected a JSON object")
     unknown = set(data) - set(KEYS)
     if unknown:
-        raise AonetError(f"{source}: unknown key(s) {', '.join(sorted(unknown))} (expected {', '.join(KEYS)})")
+        raise AonetError(
+            f"{source}: unknown key(s) {', '.join(sorted(unknown))} (expected {', '.join(KEYS)})"
+        )
     return data, base, source
 
 
@@ -84,8 +86,11 @@ def _check_runs(spec: EnsembleManifest) -> None:
         raise AonetError(f"{source}: no category models and no fallback")
     if len(spec.categories) > 1 and spec.router is None:
         raise AonetError(f"{source}: {len(spec.categories)} category models need a 'router'")
-    for where, p in [*((f"categories.{k}", v) for k, v in spec.categories.items()), ("router", spec.router),
-                     ("fallback", spec.fallback)]:
+    for where, p in [
+        *((f"categories.{k}", v) for k, v in spec.categories.items()),
+        ("router", spec.router),
+        ("fallback", spec.fallback),
+    ]:
         if p is not None and not p.is_dir():
             raise FileNotFoundError(f"{source}: {where}: no such folder {p}")
 
@@ -108,15 +113,25 @@ def load_manifest(manifest: str | os.PathLike | dict[str, Any]) -> EnsembleManif
     categories = {resolve_category(k): _path(v, base, f"{source}: categories.{k}") for k, v in cats.items()}
     router = _path(data["router"], base, f"{source}: router") if data.get("router") else None
     fallback = _path(data["fallback"], base, f"{source}: fallback") if data.get("fallback") else None
-    spec = EnsembleManifest(categories=categories, router=router, fallback=fallback,
-                            threshold=_threshold(data, source), source=source)
+    spec = EnsembleManifest(
+        categories=categories,
+        router=router,
+        fallback=fallback,
+        threshold=_threshold(data, source),
+        source=source,
+    )
     _check_runs(spec)
     return spec
 
 
-def write_manifest(path: str | os.PathLike, categories: dict[str, str | os.PathLike], *,
-                   router: str | os.PathLike | None = None, fallback: str | os.PathLike | None = None,
-                   threshold: float = 0.5) -> Path:
+def write_manifest(
+    path: str | os.PathLike,
+    categories: dict[str, str | os.PathLike],
+    *,
+    router: str | os.PathLike | None = None,
+    fallback: str | os.PathLike | None = None,
+    threshold: float = 0.5,
+) -> Path:
     """Write a manifest JSON atomically (paths stored as given)."""
     from aonet.fileio import atomic_write_json
 

@@ -72,7 +72,11 @@ def describe_os_error(exc: OSError) -> str:
     cause = _OS_CAUSES.get(name, exc.strerror or str(exc))
     if name == "EEXIST" and os.path.isfile(exc.filename):
         cause = "already exists as a file, but a folder is needed here"
-    where = os.fsdecode(exc.filename) if isinstance(exc.filename, (str, bytes, os.PathLike)) else str(exc.filename)
+    where = (
+        os.fsdecode(exc.filename)
+        if isinstance(exc.filename, (str, bytes, os.PathLike))
+        else str(exc.filename)
+    )
     if exc.filename2 is not None:
         where += f" -> {os.fsdecode(exc.filename2)}"
     return f"{where}: {cause}"

@@ -103,7 +103,9 @@ def _lock(f: Any, path: Path) -> None:
     try:
         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        raise AonetError(f"{path}: another `aonet eval` is writing this folder; wait for it or choose another --out") from None
+        raise AonetError(
+            f"{path}: another `aonet eval` is writing this folder; wait for it or choose another --out"
+        ) from None
 
 
 class RowLog:
@@ -124,15 +126,21 @@ class RowLog:
 
         self.dir = Path(out_dir)
         if self.dir.exists() and not self.dir.is_dir():
-            raise NotADirectoryError(errno.ENOTDIR, "exists and is not a folder (--out must be a folder)", str(self.dir))
+            raise NotADirectoryError(
+                errno.ENOTDIR, "exists and is not a folder (--out must be a folder)", str(self.dir)
+            )
         self.dir.mkdir(parents=True, exist_ok=True)
         self.csv_path, self.settings_path = self.dir / CSV_NAME, self.dir / SETTINGS_NAME
         self.rows: dict[tuple[str, str], dict[str, Any]] = {}
         """Rows already in the file, by (synset, model) (the last one of a shape scored twice)."""
-        resume = not overwrite and self.csv_path.is_file() and self.csv_path.stat().st_size > 0  # empty: killed at once
+        resume = (
+            not overwrite and self.csv_path.is_file() and self.csv_path.stat().st_size > 0
+        )  # empty: killed at once
         if resume:
             self._check_settings(settings)
-        self._file = self.csv_path.open("a+", newline="", encoding="utf-8")  # "w" would truncate before the lock
+        self._file = self.csv_path.open(
+            "a+", newline="", encoding="utf-8"
+        )  # "w" would truncate before the lock
         try:
             _lock(self._file, self.csv_path)
             if resume:
@@ -149,13 +157,18 @@ class RowLog:
         self._last_sync = time.monotonic()
 
     def _check_settings(self, settings: dict[str, Any]) -> None:
-        hint = "rerun with the same settings to resume, pass --overwrite to score everything again, or choose another --out"
+        hint = (
+            "rerun with the same settings to resume, pass --overwrite to score everything again, "
+            "or choose another --out"
+        )
         try:
             recorded = json.loads(self.settings_path.read_text())
         except FileNotFoundError:
-            raise AonetError(f"{self.csv_path}: exists without {SETTINGS_NAME} (written by an older aonet or another "
-                             "tool), so its rows cannot be checked: pass --overwrite to score again, or choose "
-                             "another --out") from None
+            raise AonetError(
+                f"{self.csv_path}: exists without {SETTINGS_NAME} (written by an older aonet or another "
+                "tool), so its rows cannot be checked: pass --overwrite to score again, or choose "
+                "another --out"
+            ) from None
         except (ValueError, UnicodeDecodeError) as exc:
             raise AonetError(f"{self.settings_path}: corrupt ({exc}); {hint}") from None
         differ = [k for k in sorted(set(recorded) | set(settings)) if recorded.get(k) != settings.get(k)]
@@ -179,8 +192,10 @@ class RowLog:
             return
         reader = csv.DictReader(io.StringIO(complete))
         if tuple(reader.fieldnames or ()) != ROW_FIELDS:
-            raise AonetError(f"{self.csv_path}: unexpected columns (written by another version or tool); pass "
-                             "--overwrite to score again, or choose another --out")
+            raise AonetError(
+                f"{self.csv_path}: unexpected columns (written by another version or tool); pass "
+                "--overwrite to score again, or choose another --out"
+            )
         for i, raw in enumerate(reader):
             row = parse_row(raw, f"{self.csv_path}, line {i + 2}")
             self.rows[(row["synset"], row["model"])] = row

@@ -32,7 +32,16 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-__all__ = ["METRICS", "ROW_FIELDS", "evaluate", "find_mesh", "format_table", "read_rows", "summarize", "write_rows"]
+__all__ = [
+    "METRICS",
+    "ROW_FIELDS",
+    "evaluate",
+    "find_mesh",
+    "format_table",
+    "read_rows",
+    "summarize",
+    "write_rows",
+]
 
 METRICS = ("iou", "chamfer_l1", "chamfer_l1_x10", "normal_consistency", "fscore")
 """Metrics aggregated by `summarize` (all per shape; means over shapes)."""
@@ -119,7 +128,11 @@ def summarize(
     instance_row: dict[str, Any] = {}
     for metric in METRICS:
         points = [categories[s][metric]["mean"] for s in categories]
-        stacked = np.stack([category_resamples[s][metric] for s in categories]) if bootstrap and categories else None
+        stacked = (
+            np.stack([category_resamples[s][metric] for s in categories])
+            if bootstrap and categories
+            else None
+        )
         mean_row[metric] = _estimate(
             float(np.nanmean(points)) if points else float("nan"),
             np.nanmean(stacked, axis=0) if stacked is not None else None,
@@ -177,7 +190,16 @@ def format_table(summary: dict[str, Any], *, title: str | None = None) -> str:
     Columns: IoU, Chamfer-L1 x10 (ONet's table unit), Chamfer-L1 raw, NC, F@1%, shapes, empty; cells are
     "mean [low, high]" with the bootstrap interval.
     """
-    header = ["category", "IoU ↑", "Chamfer-L1 ×10 ↓", "Chamfer-L1 raw ↓", "NC ↑", "F@1% ↑", "shapes", "empty"]
+    header = [
+        "category",
+        "IoU ↑",
+        "Chamfer-L1 ×10 ↓",
+        "Chamfer-L1 raw ↓",
+        "NC ↑",
+        "F@1% ↑",
+        "shapes",
+        "empty",
+    ]
     digits = {"iou": 3, "chamfer_l1_x10": 3, "chamfer_l1": 4, "normal_consistency": 3, "fscore": 3}
     order = ("iou", "chamfer_l1_x10", "chamfer_l1", "normal_consistency", "fscore")
     lines = []
@@ -189,14 +211,16 @@ def format_table(summary: dict[str, Any], *, title: str | None = None) -> str:
         lines.append(f"| {entry['name']} | " + " | ".join(cells) + f" | {entry['n']} | {entry['empty']} |")
     for label, key in (("**mean**", "mean"), ("instance mean", "instance_mean")):
         cells = [_format_cell(summary[key][m], digits[m]) for m in order]
-        lines.append(f"| {label} | " + " | ".join(cells) + f" | {summary['n_shapes']} | {summary['n_empty']} |")
+        lines.append(
+            f"| {label} | " + " | ".join(cells) + f" | {summary['n_shapes']} | {summary['n_empty']} |"
+        )
     confidence = int(round(100 * summary.get("confidence", 0.95)))
     cells = (f"mean [{confidence}% bootstrap interval, {summary['bootstrap']} resamples of shapes]"
              if summary.get("bootstrap") else "mean")  # fmt: skip
     lines += [
         "",
         f"Cells: {cells}. "
-        "**mean** = unweighted mean of the category means (ONet's \"mean\" row; its interval resamples within "
+        '**mean** = unweighted mean of the category means (ONet\'s "mean" row; its interval resamples within '
         "each category); instance mean = mean over all shapes.",
         "Chamfer-L1 raw: mean nearest-neighbour Euclidean distance in the normalised frame (longest bounding-box "
         "side 1), ½(accuracy + completeness); ×10 is the unit of ONet's paper tables. "
@@ -204,13 +228,18 @@ def format_table(summary: dict[str, Any], *, title: str | None = None) -> str:
         f"Empty meshes (counted with IoU 0, Chamfer √3, NC −1, F 0): {summary['n_empty']}"
         + (f", of which missing files: {summary['n_missing']}" if summary.get("n_missing") else "")
         + (f", unreadable files: {len(summary['unreadable'])}" if summary.get("unreadable") else "")
-        + (" (" + ", ".join(f"{k}: {n}" for k, n in sorted(summary["bad_prediction_kinds"].items())) + ")"
-           if summary.get("bad_prediction_kinds") else "")
+        + (
+            " (" + ", ".join(f"{k}: {n}" for k, n in sorted(summary["bad_prediction_kinds"].items())) + ")"
+            if summary.get("bad_prediction_kinds")
+            else ""
+        )
         + ".",
     ]
     if summary.get("skipped_bad_gt"):
-        lines.append(f"Shapes skipped for bad ground truth (--skip-bad-gt; not in any mean): "
-                     f"{len(summary['skipped_bad_gt'])}.")
+        lines.append(
+            f"Shapes skipped for bad ground truth (--skip-bad-gt; not in any mean): "
+            f"{len(summary['skipped_bad_gt'])}."
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -246,16 +275,28 @@ def check_options(n_samples: int, fscore_threshold: float) -> None:
         AonetError: n_samples < 1 (every mesh would score as empty) or fscore_threshold not a positive distance.
     """
     if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
-        raise AonetError(f"--n-samples {n_samples}: must be an integer >= 1 (points sampled on each predicted mesh; "
-                         "ONet: 100000)")
-    if not (isinstance(fscore_threshold, (int, float, np.floating)) and math.isfinite(fscore_threshold) and fscore_threshold > 0):
-        raise AonetError(f"--fscore-threshold {fscore_threshold}: must be a distance > 0 (default 0.01 = 1% of the "
-                         "unit cube side)")
+        raise AonetError(
+            f"--n-samples {n_samples}: must be an integer >= 1 (points sampled on each predicted mesh; "
+            "ONet: 100000)"
+        )
+    if not (
+        isinstance(fscore_threshold, (int, float, np.floating))
+        and math.isfinite(fscore_threshold)
+        and fscore_threshold > 0
+    ):
+        raise AonetError(
+            f"--fscore-threshold {fscore_threshold}: must be a distance > 0 (default 0.01 = 1% of the "
+            "unit cube side)"
+        )
 
 
 def _check_ground_truth(gt: dict[str, np.ndarray], model_dir: Path) -> None:
     """AonetError naming points.npz / pointcloud.npz when GT points, normals or the surface are unusable."""
-    for name, key in (("points.npz", "points"), ("pointcloud.npz", "pointcloud"), ("pointcloud.npz", "normals")):
+    for name, key in (
+        ("points.npz", "points"),
+        ("pointcloud.npz", "pointcloud"),
+        ("pointcloud.npz", "normals"),
+    ):
         problem = coordinate_problem(gt[key])
         if problem:
             raise AonetError(f"{model_dir / name}: {key} has {problem}")
@@ -274,12 +315,18 @@ def _read_prediction(path: Path | None) -> tuple[bytes | None, str, str]:
     return data, hashlib.sha1(data).hexdigest(), ""
 
 
-def evaluation_settings(data_root: str | os.PathLike, split: str, *, n_samples: int, seed: int,
-                        fscore_threshold: float) -> dict[str, Any]:
+def evaluation_settings(
+    data_root: str | os.PathLike, split: str, *, n_samples: int, seed: int, fscore_threshold: float
+) -> dict[str, Any]:
     """What an evaluation's rows depend on, as `evaluate` records it in OUT/eval_settings.json (a rerun with other
     settings is refused unless it overwrites)."""
-    return {"data": str(Path(data_root).resolve()), "split": split, "n_samples": int(n_samples), "seed": int(seed),
-            "fscore_threshold": float(fscore_threshold)}
+    return {
+        "data": str(Path(data_root).resolve()),
+        "split": split,
+        "n_samples": int(n_samples),
+        "seed": int(seed),
+        "fscore_threshold": float(fscore_threshold),
+    }
 
 
 def evaluate(
@@ -345,7 +392,9 @@ def evaluate(
     shapes = [dataset.models[i] for i in dataset.first_per_category(limit)]
     if not shapes:
         raise AonetError(f"{data_root}: split {split!r} has no shapes")
-    settings = evaluation_settings(data_root, split, n_samples=n_samples, seed=seed, fscore_threshold=fscore_threshold)
+    settings = evaluation_settings(
+        data_root, split, n_samples=n_samples, seed=seed, fscore_threshold=fscore_threshold
+    )
     out = Path(out_dir)
     rows: dict[tuple[str, str], dict[str, Any]] = {}
     skipped: dict[str, str] = {}
@@ -353,9 +402,11 @@ def evaluate(
         selected = set(shapes)
         foreign = [f"{s}/{m}" for s, m in row_log.rows if (s, m) not in selected]
         if foreign:
-            raise AonetError(f"{row_log.csv_path}: has {len(foreign)} shapes outside this selection (e.g. {foreign[0]}); "
-                             "rerun with the same --categories / --limit / --split to resume, pass --overwrite to "
-                             "start over, or choose another --out")
+            raise AonetError(
+                f"{row_log.csv_path}: has {len(foreign)} shapes outside this selection (e.g. {foreign[0]}); "
+                "rerun with the same --categories / --limit / --split to resume, pass --overwrite to "
+                "start over, or choose another --out"
+            )
         resumed, iou_sum = 0, 0.0
         bar = tqdm(shapes, desc="eval", unit="shape", disable=not progress, dynamic_ncols=True)
         try:
@@ -375,15 +426,24 @@ def evaluate(
                     _check_ground_truth(gt, model_dir)
                 except (AonetError, FileNotFoundError) as exc:
                     if not skip_bad_gt:
-                        raise AonetError(f"bad ground truth: {exc} (--skip-bad-gt skips and lists such shapes)") from exc
+                        raise AonetError(
+                            f"bad ground truth: {exc} (--skip-bad-gt skips and lists such shapes)"
+                        ) from exc
                     skipped[f"{synset}/{model}"] = str(exc)
                     continue
                 mesh = None
                 if data is not None:
                     mesh, problem = _load_prediction(path, data)
                 scores = eval_mesh(
-                    mesh, gt["pointcloud"], gt["normals"], gt["points"], gt["occupancies"],
-                    n_samples=n_samples, seed=seed, fscore_threshold=fscore_threshold, check_inputs=False,
+                    mesh,
+                    gt["pointcloud"],
+                    gt["normals"],
+                    gt["points"],
+                    gt["occupancies"],
+                    n_samples=n_samples,
+                    seed=seed,
+                    fscore_threshold=fscore_threshold,
+                    check_inputs=False,
                 )  # fmt: skip  (checked above: _check_ground_truth, _load_prediction)
                 rows[(synset, model)] = row_log.append({
                     "synset": synset, "category": dataset.category_names.get(synset, synset), "model": model,
@@ -395,15 +455,22 @@ def evaluate(
                 iou_sum += rows[(synset, model)]["iou"]
                 bar.set_postfix(iou=f"{iou_sum / len(rows):.3f}")
         except KeyboardInterrupt:
-            raise Interrupted(f"eval interrupted: {len(rows)} of {len(shapes)} shapes are in {row_log.csv_path}; "
-                              "rerun the same command to score the rest") from None
+            raise Interrupted(
+                f"eval interrupted: {len(rows)} of {len(shapes)} shapes are in {row_log.csv_path}; "
+                "rerun the same command to score the rest"
+            ) from None
         final = [rows[key] for key in shapes if key in rows]  # the order of an uninterrupted run
         row_log.finish(final)
     if resumed:
         log.info(f"resumed: {resumed} of {len(shapes)} shapes were already scored in {out}")
 
-    summary = summarize(final, category_names=dataset.category_names, bootstrap=bootstrap, seed=seed,
-                        fscore_threshold=fscore_threshold)
+    summary = summarize(
+        final,
+        category_names=dataset.category_names,
+        bootstrap=bootstrap,
+        seed=seed,
+        fscore_threshold=fscore_threshold,
+    )
     summary.update({
         "meshes": str(meshes_dir), "data": str(data_root), "split": split, "n_samples": n_samples,
         "skipped_bad_gt": skipped, "n_skipped_bad_gt": len(skipped),

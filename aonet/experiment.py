@@ -44,7 +44,11 @@ PUBLISHED_ABLATIONS = {
     "all-class attn1234": 0.567,
 }
 #: paper Table II method names for our variants
-TABLE2_METHODS = {"none": "per-category no-attn", "attn12": "per-category attn 1-2", "attn34": "per-category attn 3-4"}
+TABLE2_METHODS = {
+    "none": "per-category no-attn",
+    "attn12": "per-category attn 1-2",
+    "attn34": "per-category attn 3-4",
+}
 METRIC_KEYS = ("iou", "chamfer_l1_x10", "chamfer_l1", "normal_consistency", "fscore")
 
 
@@ -101,13 +105,27 @@ def run_cell(
     cfg.data.categories = tuple(train_categories)
     if max_steps is not None:
         cfg.train.max_steps = max_steps
-    dirs = VariantDirs(run=out_dir / "runs" / category / variant, gen=out_dir / "gen" / name,
-                       eval=out_dir / "eval" / name)
-    done = run_variant(cfg, dirs, split="test", categories=list(eval_categories), extract=generate_options,
-                       limit=limit, progress=progress, label=name)
+    dirs = VariantDirs(
+        run=out_dir / "runs" / category / variant, gen=out_dir / "gen" / name, eval=out_dir / "eval" / name
+    )
+    done = run_variant(
+        cfg,
+        dirs,
+        split="test",
+        categories=list(eval_categories),
+        extract=generate_options,
+        limit=limit,
+        progress=progress,
+        label=name,
+    )
     result = {
-        "cell": name, "category": category, "variant": variant, "run_dir": str(dirs.run),
-        "val_iou": _val_score(dirs.run), "test": done.evaluation["categories"], "test_mean": done.evaluation["mean"],
+        "cell": name,
+        "category": category,
+        "variant": variant,
+        "run_dir": str(dirs.run),
+        "val_iou": _val_score(dirs.run),
+        "test": done.evaluation["categories"],
+        "test_mean": done.evaluation["mean"],
     }
     atomic_write_json(cell_file, result)
     return result
@@ -161,24 +179,46 @@ def run_experiment(
     synsets = probe.categories
     names = probe.category_names
     out.mkdir(parents=True, exist_ok=True)
-    common = dict(out_dir=out, data_root=data_root, preset=preset, overrides=list(overrides), max_steps=max_steps,
-                  generate_options=generate_options, limit=limit, progress=progress)
+    common = dict(
+        out_dir=out,
+        data_root=data_root,
+        preset=preset,
+        overrides=list(overrides),
+        max_steps=max_steps,
+        generate_options=generate_options,
+        limit=limit,
+        progress=progress,
+    )
     cells = []
     for synset in synsets:
         for variant in (*variants, *extra_variants):
-            cells.append(run_cell(category=names[synset], train_categories=[synset], eval_categories=[synset],
-                                  variant=variant, **common))
+            cells.append(
+                run_cell(
+                    category=names[synset],
+                    train_categories=[synset],
+                    eval_categories=[synset],
+                    variant=variant,
+                    **common,
+                )
+            )
     all_cells = []
     if all_class:
         for variant in variants if "attn1234" not in extra_variants else (*variants, "attn1234"):
-            all_cells.append(run_cell(category="all", train_categories=synsets, eval_categories=synsets,
-                                      variant=variant, **common))
+            all_cells.append(
+                run_cell(
+                    category="all",
+                    train_categories=synsets,
+                    eval_categories=synsets,
+                    variant=variant,
+                    **common,
+                )
+            )
 
     # ---- selection on validation, per category
     selected: dict[str, dict[str, Any]] = {}
     for synset in synsets:
         options = [c for c in cells if c["category"] == names[synset] and c["variant"] in variants]
-        best = max(options, key=lambda c: (c["val_iou"] if c["val_iou"] == c["val_iou"] else -1.0))
+        best = max(options, key=lambda c: c["val_iou"] if c["val_iou"] == c["val_iou"] else -1.0)
         selected[synset] = best
     from aonet.ensemble import write_manifest
 
@@ -194,9 +234,13 @@ def run_experiment(
         "table2": _write_table2(out, synsets, names, cells, variants, selected, published),
         "table3": _write_table3(out, synsets, names, cells, all_cells, selected, extra_variants),
     }
-    result = {"cells": cells, "all_class": all_cells,
-              "selected": {names[s]: c["variant"] for s, c in selected.items()},
-              "ensemble": str(manifest), "tables": tables}
+    result = {
+        "cells": cells,
+        "all_class": all_cells,
+        "selected": {names[s]: c["variant"] for s, c in selected.items()},
+        "ensemble": str(manifest),
+        "tables": tables,
+    }
     from aonet.fileio import atomic_write_json
 
     atomic_write_json(out / "experiment.json", result)
@@ -220,9 +264,22 @@ def _mean(values: list[float]) -> float:
     return sum(values) / len(values) if values else float("nan")
 
 
-def _write(out: Path, stem: str, title: str, header: list[str], rows: list[list[str]], notes: list[str],
-           csv_header: list[str], csv_rows: list[list[Any]]) -> dict[str, str]:
-    md = [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]
+def _write(
+    out: Path,
+    stem: str,
+    title: str,
+    header: list[str],
+    rows: list[list[str]],
+    notes: list[str],
+    csv_header: list[str],
+    csv_rows: list[list[Any]],
+) -> dict[str, str]:
+    md = [
+        f"## {title}",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|",
+    ]
     md += ["| " + " | ".join(r) + " |" for r in rows]
     md += ["", *notes]
     (out / f"{stem}.md").write_text("\n".join(md) + "\n")
@@ -233,16 +290,21 @@ def _write(out: Path, stem: str, title: str, header: list[str], rows: list[list[
     return {"md": str(out / f"{stem}.md"), "csv": str(out / f"{stem}.csv")}
 
 
-_UNITS = ("Ours: IoU of the extracted mesh on the GT occupancy points; Chamfer-L1 ×10 (ONet's table unit: "
-          "10 × mean nearest-neighbour distance, normalised frame with longest bbox side 1); NC = normal "
-          "consistency; F@1% = F-score at 1% of the unit cube side. Cells: mean [95% bootstrap interval].")
+_UNITS = (
+    "Ours: IoU of the extracted mesh on the GT occupancy points; Chamfer-L1 ×10 (ONet's table unit: "
+    "10 × mean nearest-neighbour distance, normalised frame with longest bbox side 1); NC = normal "
+    "consistency; F@1% = F-score at 1% of the unit cube side. Cells: mean [95% bootstrap interval]."
+)
 
 
 def _write_table1(out, synsets, names, selected, published) -> dict[str, str]:
     methods = ["3D-R2N2", "Pix2Mesh", "ONet", "Salvi2020-ensemble"]
     pub = {(r["method"], r["category"]): r for r in published if r["source"] == "paper Table I"}
-    header = ["category"] + [f"{m} IoU / CD / NC (published, not re-run)" for m in methods] + \
-        ["ours: variant", "ours IoU", "ours Chamfer-L1 ×10", "ours NC", "ours F@1%"]
+    header = (
+        ["category"]
+        + [f"{m} IoU / CD / NC (published, not re-run)" for m in methods]
+        + ["ours: variant", "ours IoU", "ours Chamfer-L1 ×10", "ours NC", "ours F@1%"]
+    )
     rows, csv_rows = [], []
     ours_means: dict[str, list[float]] = {k: [] for k in METRIC_KEYS}
     for s in [*synsets, "mean"]:
@@ -250,8 +312,11 @@ def _write_table1(out, synsets, names, selected, published) -> dict[str, str]:
         row = [label if s != "mean" else "**mean**"]
         for m in methods:
             r = pub.get((m, label))
-            row.append(f"{float(r['iou']):.3f} / {float(r['chamfer_l1']):.3f} / {float(r['normal_consistency']):.3f}"
-                       if r else "–")
+            row.append(
+                f"{float(r['iou']):.3f} / {float(r['chamfer_l1']):.3f} / {float(r['normal_consistency']):.3f}"
+                if r
+                else "–"
+            )
         if s == "mean":
             est = {k: {"mean": _mean(v)} for k, v in ours_means.items()}
             variant = ""
@@ -261,29 +326,59 @@ def _write_table1(out, synsets, names, selected, published) -> dict[str, str]:
             variant = cell["variant"]
             for k in METRIC_KEYS:
                 ours_means[k].append(est.get(k, {}).get("mean", float("nan")))
-        row += [variant] + [_cell(est.get(k)) for k in ("iou", "chamfer_l1_x10", "normal_consistency", "fscore")]
+        row += [variant] + [
+            _cell(est.get(k)) for k in ("iou", "chamfer_l1_x10", "normal_consistency", "fscore")
+        ]
         rows.append(row)
-        csv_rows.append([label, variant] + [est.get(k, {}).get("mean") for k in METRIC_KEYS]
-                        + [est.get(k, {}).get("ci") for k in METRIC_KEYS]
-                        + [pub.get((m, label), {}).get(f) for m in methods for f in ("iou", "chamfer_l1", "normal_consistency")])
+        csv_rows.append(
+            [label, variant]
+            + [est.get(k, {}).get("mean") for k in METRIC_KEYS]
+            + [est.get(k, {}).get("ci") for k in METRIC_KEYS]
+            + [
+                pub.get((m, label), {}).get(f)
+                for m in methods
+                for f in ("iou", "chamfer_l1", "normal_consistency")
+            ]
+        )
     notes = [
-        "Published columns are copied from the papers (paper Table I; `aonet/resources/paper_tables.csv`): **published, "
-        "not re-run**, on real ShapeNet. Their Chamfer-L1 is ×10 for 3D-R2N2 / Pix2Mesh / ONet; the Salvi et al. "
-        "column is as printed in their paper (unit unclear, apparently raw).",
+        "Published columns are copied from the papers (paper Table I; `aonet/resources/paper_tables.csv`): "
+        "**published, not re-run**, on real ShapeNet. Their Chamfer-L1 is ×10 for 3D-R2N2 / Pix2Mesh / ONet; "
+        "the Salvi et al. column is as printed in their paper (unit unclear, apparently raw).",
         "Ours: the per-category variant chosen on the validation split, evaluated on this dataset's test split "
         "(if it is synthetic, the numbers are not comparable with the published ones).",
         _UNITS,
     ]
-    csv_header = ["category", "variant", *[f"ours_{k}" for k in METRIC_KEYS], *[f"ours_{k}_ci" for k in METRIC_KEYS],
-                  *[f"published_{m}_{f}" for m in methods for f in ("iou", "chamfer_l1", "nc")]]
-    return _write(out, "table1", "Table I — single-image reconstruction, ours vs published", header, rows, notes,
-                  csv_header, csv_rows)
+    csv_header = [
+        "category",
+        "variant",
+        *[f"ours_{k}" for k in METRIC_KEYS],
+        *[f"ours_{k}_ci" for k in METRIC_KEYS],
+        *[f"published_{m}_{f}" for m in methods for f in ("iou", "chamfer_l1", "nc")],
+    ]
+    return _write(
+        out,
+        "table1",
+        "Table I — single-image reconstruction, ours vs published",
+        header,
+        rows,
+        notes,
+        csv_header,
+        csv_rows,
+    )
 
 
 def _write_table2(out, synsets, names, cells, variants, selected, published) -> dict[str, str]:
     pub = {(r["method"], r["category"]): r for r in published if r["source"] == "paper Table II"}
-    header = ["category", "variant", "val IoU (selection)", "test IoU", "Chamfer-L1 ×10", "NC", "F@1%",
-              "published IoU (paper Table II, not re-run)"]
+    header = [
+        "category",
+        "variant",
+        "val IoU (selection)",
+        "test IoU",
+        "Chamfer-L1 ×10",
+        "NC",
+        "F@1%",
+        "published IoU (paper Table II, not re-run)",
+    ]
     rows, csv_rows = [], []
     for s in synsets:
         for c in cells:
@@ -292,40 +387,93 @@ def _write_table2(out, synsets, names, cells, variants, selected, published) -> 
             est = c["test"].get(s, {})
             chosen = selected[s]["cell"] == c["cell"]
             p = pub.get((TABLE2_METHODS.get(c["variant"], ""), names[s]))
-            rows.append([names[s], c["variant"] + (" ✓" if chosen else ""), f"{c['val_iou']:.3f}"]
-                        + [_cell(est.get(k)) for k in ("iou", "chamfer_l1_x10", "normal_consistency", "fscore")]
-                        + [f"{float(p['iou']):.3f}" if p else "–"])
-            csv_rows.append([names[s], c["variant"], chosen, c["val_iou"]] + [est.get(k, {}).get("mean") for k in METRIC_KEYS]
-                            + [est.get(k, {}).get("ci") for k in METRIC_KEYS] + [p["iou"] if p else None])
+            rows.append(
+                [names[s], c["variant"] + (" ✓" if chosen else ""), f"{c['val_iou']:.3f}"]
+                + [_cell(est.get(k)) for k in ("iou", "chamfer_l1_x10", "normal_consistency", "fscore")]
+                + [f"{float(p['iou']):.3f}" if p else "–"]
+            )
+            csv_rows.append(
+                [names[s], c["variant"], chosen, c["val_iou"]]
+                + [est.get(k, {}).get("mean") for k in METRIC_KEYS]
+                + [est.get(k, {}).get("ci") for k in METRIC_KEYS]
+                + [p["iou"] if p else None]
+            )
     for v in variants:
-        vals = [c["test"].get(s, {}).get("iou", {}).get("mean", float("nan"))
-                for s in synsets for c in cells if c["category"] == names[s] and c["variant"] == v]
+        vals = [
+            c["test"].get(s, {}).get("iou", {}).get("mean", float("nan"))
+            for s in synsets
+            for c in cells
+            if c["category"] == names[s] and c["variant"] == v
+        ]
         p = pub.get((TABLE2_METHODS.get(v, ""), "mean"))
-        rows.append(["**mean**", v, "", f"{_mean(vals):.3f}", "", "", "", f"{float(p['iou']):.3f}" if p else "–"])
+        rows.append(
+            ["**mean**", v, "", f"{_mean(vals):.3f}", "", "", "", f"{float(p['iou']):.3f}" if p else "–"]
+        )
     notes = ["✓ = chosen for the ensemble by the validation IoU (never by test).", _UNITS]
-    csv_header = ["category", "variant", "selected", "val_iou", *METRIC_KEYS, *[f"{k}_ci" for k in METRIC_KEYS],
-                  "published_iou"]
-    return _write(out, "table2", "Table II — per-category models by variant", header, rows, notes, csv_header, csv_rows)
+    csv_header = [
+        "category",
+        "variant",
+        "selected",
+        "val_iou",
+        *METRIC_KEYS,
+        *[f"{k}_ci" for k in METRIC_KEYS],
+        "published_iou",
+    ]
+    return _write(
+        out, "table2", "Table II — per-category models by variant", header, rows, notes, csv_header, csv_rows
+    )
 
 
 def _write_table3(out, synsets, names, cells, all_cells, selected, extra_variants) -> dict[str, str]:
-    header = ["model", "mean IoU", "mean Chamfer-L1 ×10", "mean NC", "published IoU (paper Table III, not re-run)"]
+    header = [
+        "model",
+        "mean IoU",
+        "mean Chamfer-L1 ×10",
+        "mean NC",
+        "published IoU (paper Table III, not re-run)",
+    ]
     rows, csv_rows = [], []
 
     def add(label: str, ests: list[dict[str, Any]], published: float | None) -> None:
         means = {k: _mean([e.get(k, {}).get("mean", float("nan")) for e in ests]) for k in METRIC_KEYS}
-        rows.append([label, f"{means['iou']:.3f}", f"{means['chamfer_l1_x10']:.3f}", f"{means['normal_consistency']:.3f}",
-                     f"{published:.3f}" if published is not None else "–"])
+        rows.append(
+            [
+                label,
+                f"{means['iou']:.3f}",
+                f"{means['chamfer_l1_x10']:.3f}",
+                f"{means['normal_consistency']:.3f}",
+                f"{published:.3f}" if published is not None else "–",
+            ]
+        )
         csv_rows.append([label, *[means[k] for k in METRIC_KEYS], published])
 
     add("per-category ensemble (selected on val)", [selected[s]["test"].get(s, {}) for s in synsets], 0.600)
     for v in extra_variants:
-        ests = [c["test"].get(s, {}) for s in synsets for c in cells if c["category"] == names[s] and c["variant"] == v]
+        ests = [
+            c["test"].get(s, {})
+            for s in synsets
+            for c in cells
+            if c["category"] == names[s] and c["variant"] == v
+        ]
         add(f"{v} (per category)", ests, PUBLISHED_ABLATIONS.get(f"{v} (per category)"))
     for c in all_cells:
-        add(f"all-class {c['variant']}", [c["test"].get(s, {}) for s in synsets],
-            PUBLISHED_ABLATIONS.get(f"all-class {c['variant']}"))
-    notes = ["Means are unweighted over categories. Published: Salvi et al. Table III (ensemble: Table I), "
-             "real ShapeNet, not re-run.", _UNITS]
-    return _write(out, "table3", "Table III — ablations", header, rows, notes,
-                  ["model", *[f"mean_{k}" for k in METRIC_KEYS], "published_iou"], csv_rows)
+        add(
+            f"all-class {c['variant']}",
+            [c["test"].get(s, {}) for s in synsets],
+            PUBLISHED_ABLATIONS.get(f"all-class {c['variant']}"),
+        )
+    notes = [
+        "Means are unweighted over categories. Published: Salvi et al. Table III (ensemble: Table I), "
+        "real ShapeNet, not re-run.",
+        _UNITS,
+    ]
+    return _write(
+        out,
+        "table3",
+        "Table III — ablations",
+        header,
+        rows,
+        notes,
+        ["model", *[f"mean_{k}" for k in METRIC_KEYS], "published_iou"],
+        csv_rows,
+    )

@@ -140,14 +140,19 @@ class ExtractOptions:
     compile: bool = False
     """torch.compile the folded decoder (faster decoding after a slow first call; needs a C++ compiler)."""
 
-    def extract(self, model: Any, code: torch.Tensor, *, tau: float = 0.2,
-                device: torch.device | str | None = None) -> tuple[trimesh.Trimesh, dict[str, Any]]:
+    def extract(
+        self, model: Any, code: torch.Tensor, *, tau: float = 0.2, device: torch.device | str | None = None
+    ) -> tuple[trimesh.Trimesh, dict[str, Any]]:
         """Mesh of one code (c_dim,) of `model` (eval mode) -> (mesh, `extract_mesh` stats).
 
         `tau` is the surface probability used when `threshold` is None (the run's own)."""
         return extract_mesh(
-            ModelField(model, code, bf16=fast_bf16(code.device) if self.bf16 is None else self.bf16,
-                       compile=self.compile),
+            ModelField(
+                model,
+                code,
+                bf16=fast_bf16(code.device) if self.bf16 is None else self.bf16,
+                compile=self.compile,
+            ),
             resolution0=self.resolution0,
             upsampling_steps=self.upsampling_steps,
             threshold=self.threshold if self.threshold is not None else tau,

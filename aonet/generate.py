@@ -2,8 +2,9 @@
 
 `generate(run, data_root, split, out)` writes ``out/meshes/<synset>/<model>.off`` (the layout of ONet's
 `generate.py`, so `aonet eval` scores either), the input image the network saw as ``out/input/<synset>/<model>.png``,
-per-mesh timings in ``out/generation.csv`` (a row appended as each mesh is written) and a summary in ``out/generation.json``. Meshes are in the normalised
-object frame of the data. Existing meshes are kept unless `overwrite`, so an interrupted run resumes.
+per-mesh timings in ``out/generation.csv`` (a row appended as each mesh is written) and a summary in
+``out/generation.json``. Meshes are in the normalised object frame of the data. Existing meshes are kept unless
+`overwrite`, so an interrupted run resumes.
 """
 
 from __future__ import annotations
@@ -87,7 +88,9 @@ def generate(
     device = select_device(device)
     model = load_model(run_dir, device=device)
     threshold = cfg.train.threshold if options.threshold is None else options.threshold
-    dataset = ShapeNetDataset(data_root, split, categories, img_size=cfg.data.img_size, n_points=1, random_view=False)
+    dataset = ShapeNetDataset(
+        data_root, split, categories, img_size=cfg.data.img_size, n_points=1, random_view=False
+    )
     indices = dataset.first_per_category(limit)
     if not indices:
         raise AonetError(f"{data_root}: split {split!r} has no shapes")
@@ -96,7 +99,9 @@ def generate(
 
     rows: list[dict[str, Any]] = []
     skipped = 0
-    timing_file = out / "generation.csv"  # one row appended per mesh as it is written: a rerun keeps earlier rows
+    timing_file = (
+        out / "generation.csv"
+    )  # one row appended per mesh as it is written: a rerun keeps earlier rows
     if overwrite or not timing_file.is_file() or timing_file.stat().st_size == 0:
         with timing_file.open("w", newline="") as f:
             csv.DictWriter(f, fieldnames=TIMING_FIELDS).writeheader()
@@ -131,7 +136,8 @@ def generate(
         rows.append(row)
         with timing_file.open("a", newline="") as f:
             csv.DictWriter(f, fieldnames=TIMING_FIELDS).writerow(
-                {k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in row.items()})
+                {k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in row.items()}
+            )
         bar.set_postfix(mesh_s=f"{row['seconds_encode'] + row['seconds_extract']:.2f}", faces=len(mesh.faces))
 
     def mean(key: str) -> float | None:

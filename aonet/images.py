@@ -181,7 +181,9 @@ def to_rgba(image: Image.Image) -> tuple[Image.Image, bool]:
     if mode in ("I", "F") or mode.startswith("I;16"):
         image = _high_bit_to_8bit(image)
         mode = "L"
-    has_alpha = mode in ("RGBA", "LA", "La", "RGBa", "PA") or (mode in ("P", "L", "RGB") and "transparency" in image.info)
+    has_alpha = mode in ("RGBA", "LA", "La", "RGBa", "PA") or (
+        mode in ("P", "L", "RGB") and "transparency" in image.info
+    )
     if has_alpha:
         rgba = image.convert("RGBA")
         has_alpha = bool(np.asarray(rgba)[..., 3].min() < 255)
@@ -216,7 +218,9 @@ def open_image(
     elif isinstance(source, Image.Image):
         image = source
         if image.width * image.height > max_pixels:
-            raise AonetError(f"{label}: {image.width}x{image.height} pixels is over the {max_pixels / 1e6:.0f} Mpx limit")
+            raise AonetError(
+                f"{label}: {image.width}x{image.height} pixels is over the {max_pixels / 1e6:.0f} Mpx limit"
+            )
     elif isinstance(source, np.ndarray):
         image = _from_array(source, label)
     elif type(source).__module__.startswith("torch"):
@@ -228,8 +232,10 @@ def open_image(
     notes = []
     if frames > 1:
         if not first_frame:
-            raise AonetError(f"{label}: animated image with {frames} frames; save one frame as PNG/JPEG "
-                             "(or pass first_frame=True / --first-frame to use the first)")
+            raise AonetError(
+                f"{label}: animated image with {frames} frames; save one frame as PNG/JPEG "
+                "(or pass first_frame=True / --first-frame to use the first)"
+            )
         image.seek(0)
         notes.append(f"animated ({frames} frames): used the first frame")
     try:
@@ -238,8 +244,10 @@ def open_image(
         notes.append(f"ignored unreadable EXIF orientation ({exc})")
     mode = image.mode
     if min(image.size) < MIN_SIDE:
-        raise AonetError(f"{label}: {image.width}x{image.height} pixels is too small (need at least "
-                         f"{MIN_SIDE} px per side)")
+        raise AonetError(
+            f"{label}: {image.width}x{image.height} pixels is too small (need at least "
+            f"{MIN_SIDE} px per side)"
+        )
     try:
         rgba, has_alpha = to_rgba(image)
     except (OSError, ValueError) as exc:
@@ -320,7 +328,9 @@ def frame_object(
     canvas = np.full((side, side, 3), WHITE, dtype=np.uint8)
     y0, x0 = (side - ch) // 2, (side - cw) // 2
     canvas[y0 : y0 + ch, x0 : x0 + cw] = crop[: side - y0, : side - x0]
-    return Image.fromarray(canvas).resize((size, size), Image.Resampling.LANCZOS if side > size else Image.Resampling.BICUBIC)
+    return Image.fromarray(canvas).resize(
+        (size, size), Image.Resampling.LANCZOS if side > size else Image.Resampling.BICUBIC
+    )
 
 
 def remove_background(rgb: Image.Image, model: str = "u2net") -> np.ndarray:
@@ -336,8 +346,10 @@ def remove_background(rgb: Image.Image, model: str = "u2net") -> np.ndarray:
     home = Path(os.environ.get("U2NET_HOME", Path.home() / ".u2net")).expanduser()
     weights = home / f"{model}.onnx"
     if not weights.is_file():
-        raise AonetError(f"background removal: no local rembg model at {weights} (aonet never downloads one; "
-                         "put the .onnx file there or set U2NET_HOME)")
+        raise AonetError(
+            f"background removal: no local rembg model at {weights} (aonet never downloads one; "
+            "put the .onnx file there or set U2NET_HOME)"
+        )
     session = rembg.new_session(model)
     out = rembg.remove(rgb, session=session)
     return np.asarray(out.convert("RGBA"))[..., 3]
@@ -373,10 +385,14 @@ def prepare_image(
         raise AonetError(f"foreground_ratio must be in [0.05, 1], got {foreground_ratio}")
     if background not in ("auto", "remove", "keep"):
         raise AonetError(f"background must be auto, remove or keep, got {background!r}")
-    rgba_image, info, has_alpha = open_image(source, name=name, max_pixels=max_pixels, first_frame=first_frame)
+    rgba_image, info, has_alpha = open_image(
+        source, name=name, max_pixels=max_pixels, first_frame=first_frame
+    )
     rgba = np.asarray(rgba_image)
     if background != "keep" and not has_alpha and background == "remove":
-        rgba = np.concatenate([rgba[..., :3], remove_background(rgba_image.convert("RGB"))[..., None]], axis=2)
+        rgba = np.concatenate(
+            [rgba[..., :3], remove_background(rgba_image.convert("RGB"))[..., None]], axis=2
+        )
         has_alpha, info.background = True, "removed"
     rgb = composite_on_white(rgba) if has_alpha else np.ascontiguousarray(rgba[..., :3])
     box = None
@@ -391,7 +407,9 @@ def prepare_image(
                 box = mask_box(mask)
                 if int(colour.min()) < 235:  # plain but not white: whiten it, as in the renders
                     rgb = np.where(mask[..., None], rgb, np.uint8(WHITE))
-                    info.notes.append(f"replaced plain background colour {tuple(int(c) for c in colour)} by white")
+                    info.notes.append(
+                        f"replaced plain background colour {tuple(int(c) for c in colour)} by white"
+                    )
             else:
                 info.notes.append("no plain background found: using the whole image (try background removal)")
         if box is None and info.background != "none":
@@ -413,4 +431,8 @@ def to_tensor(image: Image.Image) -> Any:
     """RGB PIL image -> (3, H, W) float32 tensor in [0, 1]."""
     import torch
 
-    return torch.from_numpy(np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0).permute(2, 0, 1).contiguous()
+    return (
+        torch.from_numpy(np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0)
+        .permute(2, 0, 1)
+        .contiguous()
+    )

@@ -34,8 +34,13 @@ MeshProblem = Literal["unreadable", "truncated", "bad_index", "non_finite", "out
 _OFF_HEADER = re.compile(r"^(ST)?C?N?OFF$", re.IGNORECASE)  # [ST][C][N]OFF; the 4D / nD variants are refused
 
 
-_LABELS = {"unreadable": "unreadable", "truncated": "truncated", "bad_index": "bad face index",
-           "non_finite": "non-finite coordinates", "out_of_range": "coordinates out of range"}
+_LABELS = {
+    "unreadable": "unreadable",
+    "truncated": "truncated",
+    "bad_index": "bad face index",
+    "non_finite": "non-finite coordinates",
+    "out_of_range": "coordinates out of range",
+}
 
 
 class MeshFileError(AonetError):
@@ -60,7 +65,9 @@ def _int_tokens(tokens: list[str], path: str, what: str) -> list[int]:
     try:
         return [int(t) for t in tokens]
     except ValueError:
-        raise MeshFileError(path, "unreadable", f"{what}: expected integers, got {' '.join(tokens)!r}") from None
+        raise MeshFileError(
+            path, "unreadable", f"{what}: expected integers, got {' '.join(tokens)!r}"
+        ) from None
 
 
 def _check_arrays(vertices: np.ndarray, faces: np.ndarray, path: str) -> None:
@@ -72,7 +79,11 @@ def _check_arrays(vertices: np.ndarray, faces: np.ndarray, path: str) -> None:
             raise MeshFileError(path, "bad_index", f"index {bad}, {len(vertices)} vertices")
     finite = np.isfinite(vertices)
     if not finite.all():
-        raise MeshFileError(path, "non_finite", f"NaN or inf in {int((~finite.all(axis=1)).sum())} of {len(vertices)} vertices")
+        raise MeshFileError(
+            path,
+            "non_finite",
+            f"NaN or inf in {int((~finite.all(axis=1)).sum())} of {len(vertices)} vertices",
+        )
 
 
 def parse_off(text: str, path: str | os.PathLike = "<OFF>") -> tuple[np.ndarray, np.ndarray]:
@@ -101,7 +112,9 @@ def parse_off(text: str, path: str | os.PathLike = "<OFF>") -> tuple[np.ndarray,
     if not head or not _OFF_HEADER.match(head[0]):
         detail = f"not an OFF file: starts with {head[0][:20]!r}" if head else "empty file"
         raise MeshFileError(path, "unreadable", detail)
-    if head[0].upper() == "OFF":  # fast path: an all-triangle file is 3 V + 4 F numbers, each face starting with 3
+    if (
+        head[0].upper() == "OFF"
+    ):  # fast path: an all-triangle file is 3 V + 4 F numbers, each face starting with 3
         mesh = _parse_triangles(text)
         if mesh is not None:
             _check_arrays(*mesh, path)
@@ -127,7 +140,9 @@ def _off_sections(body_text: str, path: str) -> tuple[int, list[list[str]], list
         raise MeshFileError(path, "truncated", "no vertex and face counts after the header")
     counts = _int_tokens(lines[0][:3], path, "counts line")
     if len(counts) < 2 or min(counts) < 0:
-        raise MeshFileError(path, "unreadable", f"counts line: expected 'vertices faces edges', got {lines[0]}")
+        raise MeshFileError(
+            path, "unreadable", f"counts line: expected 'vertices faces edges', got {lines[0]}"
+        )
     n_vertices, n_faces = counts[0], counts[1]
     body = lines[1:]
     if len(body) < n_vertices:
@@ -146,7 +161,9 @@ def _off_vertices(lines: list[list[str]], path: str) -> np.ndarray:
         vertices = np.array([tokens[:3] for tokens in lines], dtype=np.float64)
     except ValueError:
         bad = next(i for i, t in enumerate(lines) if len(t) < 3 or not _all_float(t[:3]))
-        raise MeshFileError(path, "unreadable", f"vertex {bad}: expected x y z, got {' '.join(lines[bad])!r}") from None
+        raise MeshFileError(
+            path, "unreadable", f"vertex {bad}: expected x y z, got {' '.join(lines[bad])!r}"
+        ) from None
     return vertices.reshape(len(lines), 3)
 
 
@@ -156,7 +173,9 @@ def _off_polygons(lines: list[list[str]], n_vertices: int, path: str) -> list[li
     for i, tokens in enumerate(lines):
         size = _int_tokens(tokens[:1], path, f"face {i}")[0]
         if size < 3 or len(tokens) < 1 + size:
-            raise MeshFileError(path, "unreadable", f"face {i}: {' '.join(tokens)!r} is not 'k i_1 ... i_k', k >= 3")
+            raise MeshFileError(
+                path, "unreadable", f"face {i}: {' '.join(tokens)!r} is not 'k i_1 ... i_k', k >= 3"
+            )
         indices = tokens[1 : 1 + size]
         if not all(re.fullmatch(r"[+-]?\d+", t) for t in indices):
             raise MeshFileError(path, "bad_index", f"face {i}: non-integer index in {' '.join(tokens)!r}")
@@ -210,7 +229,9 @@ def _off_mesh(data: bytes, path: Path) -> trimesh.Trimesh:
     try:
         text = data.decode("ascii")
     except UnicodeDecodeError as exc:
-        raise MeshFileError(path, "unreadable", f"not ASCII OFF (byte {exc.start}); binary OFF is not read") from None
+        raise MeshFileError(
+            path, "unreadable", f"not ASCII OFF (byte {exc.start}); binary OFF is not read"
+        ) from None
     vertices, faces = parse_off(text, path)
     return trimesh.Trimesh(vertices, faces, process=False)
 
@@ -287,7 +308,9 @@ def check_coordinates(mesh: trimesh.Trimesh, bound: float, path: str | os.PathLi
     if len(vertices):
         largest = float(np.abs(vertices).max())
         if not largest <= bound:
-            raise MeshFileError(path, "out_of_range", f"|coordinate| up to {largest:.3g}, more than {bound:g}")
+            raise MeshFileError(
+                path, "out_of_range", f"|coordinate| up to {largest:.3g}, more than {bound:g}"
+            )
 
 
 # --------------------------------------------------------------------------------------------------- writing
@@ -319,8 +342,10 @@ def export_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, file_type: str |
     if file_type not in MESH_FORMATS:
         raise AonetError(f"{path}: mesh format must be one of {', '.join(MESH_FORMATS)}, got {file_type!r}")
     if len(mesh.faces) == 0:
-        raise AonetError(f"{path.name}: the mesh is empty (no point is occupied at this threshold; "
-                         "try a lower --threshold or check the image framing)")
+        raise AonetError(
+            f"{path.name}: the mesh is empty (no point is occupied at this threshold; "
+            "try a lower --threshold or check the image framing)"
+        )
     if file_type == "off":
         write_off(mesh, path)
         return path

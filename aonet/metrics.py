@@ -156,7 +156,10 @@ def eval_pointcloud(
 
 def chamfer_l1(points_a: np.ndarray, points_b: np.ndarray) -> float:
     """Chamfer-L1 (ONet): mean of the two directions' mean nearest-neighbour Euclidean distances."""
-    return 0.5 * (float(nearest_neighbours(points_a, points_b)[0].mean()) + float(nearest_neighbours(points_b, points_a)[0].mean()))
+    return 0.5 * (
+        float(nearest_neighbours(points_a, points_b)[0].mean())
+        + float(nearest_neighbours(points_b, points_a)[0].mean())
+    )
 
 
 def is_empty(mesh: trimesh.Trimesh | None) -> bool:

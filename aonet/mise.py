@@ -41,7 +41,6 @@ def lattice_to_points(index: np.ndarray | torch.Tensor, cells: int, box: float) 
     return box * (index / cells - 0.5)
 
 
-
 def evaluate_field(
     field: Field, points: torch.Tensor, *, chunk: int = 65536, device: torch.device | str | None = None
 ) -> np.ndarray:
@@ -157,7 +156,9 @@ def mise(
         counts: number of points evaluated in each round (sum = points evaluated).
     """
     if resolution0 < 1 or upsampling_steps < 0:
-        raise AonetError(f"need resolution0 >= 1 and upsampling_steps >= 0, got {resolution0}, {upsampling_steps}")
+        raise AonetError(
+            f"need resolution0 >= 1 and upsampling_steps >= 0, got {resolution0}, {upsampling_steps}"
+        )
     depth = upsampling_steps
     n = (resolution0 << depth) + 1
     values = np.zeros((n, n, n), dtype=np.float32)
@@ -192,10 +193,14 @@ def mise(
             lo, hi = _bounds(split)  # work on the split voxels' bounding box only
             split = split[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
             if lvl + 1 < depth:
-                children = leaves[lvl + 1][2 * lo[0] : 2 * hi[0], 2 * lo[1] : 2 * hi[1], 2 * lo[2] : 2 * hi[2]]
+                children = leaves[lvl + 1][
+                    2 * lo[0] : 2 * hi[0], 2 * lo[1] : 2 * hi[1], 2 * lo[2] : 2 * hi[2]
+                ]
                 children |= split.repeat(2, 0).repeat(2, 1).repeat(2, 2)
             half = 1 << (depth - lvl - 1)
-            corners = _voxel_lattice_points(split)  # at half spacing, from lattice point 2 * lo of the sub-lattice
+            corners = _voxel_lattice_points(
+                split
+            )  # at half spacing, from lattice point 2 * lo of the sub-lattice
             sub_exists = exists[::half, ::half, ::half][
                 2 * lo[0] : 2 * hi[0] + 1, 2 * lo[1] : 2 * hi[1] + 1, 2 * lo[2] : 2 * hi[2] + 1
             ]  # view
@@ -258,7 +263,9 @@ def marching_cubes(grid: np.ndarray, level: float, box: float) -> tuple[np.ndarr
     except RuntimeError:  # "No surface found" (cannot happen with the padding, kept for safety)
         return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
     cells = grid.shape[0] - 1
-    vertices = lattice_to_points(vertices.astype(np.float64) + (np.array(lo) - 1.0), cells, box)  # undo pad, crop
+    vertices = lattice_to_points(
+        vertices.astype(np.float64) + (np.array(lo) - 1.0), cells, box
+    )  # undo pad, crop
     return vertices, faces.astype(np.int64)
 
 
@@ -271,7 +278,9 @@ def simplify_mesh(mesh: trimesh.Trimesh, n_faces: int) -> trimesh.Trimesh:
     if len(mesh.faces) <= n_faces:
         return mesh
     vertices, faces = fast_simplification.simplify(
-        np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int32), target_count=n_faces
+        np.asarray(mesh.vertices, dtype=np.float64),
+        np.asarray(mesh.faces, dtype=np.int32),
+        target_count=n_faces,
     )
     return trimesh.Trimesh(vertices, faces, process=False)
 
@@ -317,7 +326,9 @@ def refine_mesh(
             loss = loss + normal_weight * (face_normal - target_normal).pow(2).sum(dim=1).mean()
             (vertices.grad,) = torch.autograd.grad(loss, [vertices])
             optimizer.step()
-    return trimesh.Trimesh(vertices.detach().cpu().numpy().astype(np.float64), np.asarray(mesh.faces), process=False)
+    return trimesh.Trimesh(
+        vertices.detach().cpu().numpy().astype(np.float64), np.asarray(mesh.faces), process=False
+    )
 
 
 def extract_mesh(
@@ -398,5 +409,10 @@ def extract_mesh(
         mesh = refine_mesh(mesh, field, threshold=threshold, steps=refine_steps, device=device)
         seconds["refine"] = time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_start
-    stats = {"points_evaluated": int(sum(counts)), "points_per_round": counts, "cells": cells, "seconds": seconds}
+    stats = {
+        "points_evaluated": int(sum(counts)),
+        "points_per_round": counts,
+        "cells": cells,
+        "seconds": seconds,
+    }
     return mesh, stats

@@ -60,8 +60,17 @@ class QuickstartSettings:
 
 
 FAST = QuickstartSettings(
-    categories=("chair", "table"), shapes_per_category=5, n_views=2, n_points=5000, n_surface=2000,
-    max_steps=20, train_seconds=60, validate_every=10, resolution0=16, upsampling_steps=0, eval_samples=2000,
+    categories=("chair", "table"),
+    shapes_per_category=5,
+    n_views=2,
+    n_points=5000,
+    n_surface=2000,
+    max_steps=20,
+    train_seconds=60,
+    validate_every=10,
+    resolution0=16,
+    upsampling_steps=0,
+    eval_samples=2000,
 )
 """Settings for tests and smoke runs (seconds, meaningless numbers)."""
 
@@ -71,8 +80,9 @@ DATA_FIELDS = ("categories", "shapes_per_category", "n_views", "img_size", "n_po
 be kept as they are, mixing the two)."""
 
 
-def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | None = None, *,
-                   progress: bool = True) -> Path:
+def run_quickstart(
+    out_dir: str | os.PathLike, settings: QuickstartSettings | None = None, *, progress: bool = True
+) -> Path:
     """Build data, train, reconstruct, evaluate, report. Returns the path of report.html.
 
     Layout: out_dir/{data, runs/<variant>, gen/<variant>, eval/<variant>, grids/*.png, report.md, report.html,
@@ -97,9 +107,15 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
 
     data = out / "data"
     stage(f"building {s.shapes_per_category} synthetic shapes x {len(s.categories)} categories -> {data}")
-    build_synthetic(data, list(s.categories), s.shapes_per_category, progress=progress,
-                    settings=BuildSettings(n_views=s.n_views, img_size=s.img_size, n_points=s.n_points,
-                                           n_surface=s.n_surface))
+    build_synthetic(
+        data,
+        list(s.categories),
+        s.shapes_per_category,
+        progress=progress,
+        settings=BuildSettings(
+            n_views=s.n_views, img_size=s.img_size, n_points=s.n_points, n_surface=s.n_surface
+        ),
+    )
     gens, tables, scores = {}, {}, {}
     warnings: list[str] = []
     extract = ExtractOptions(resolution0=s.resolution0, upsampling_steps=s.upsampling_steps, bf16=False)
@@ -108,14 +124,20 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
         cfg = _train_config(s, variant, data)
         dirs = VariantDirs(run=out / "runs" / variant, gen=out / "gen" / variant, eval=out / "eval" / variant)
         stage(f"'{variant}': {s.max_steps} training steps, then the test images reconstructed and scored")
-        done = run_variant(cfg, dirs, extract=extract, n_samples=s.eval_samples, progress=progress, label=variant)
+        done = run_variant(
+            cfg, dirs, extract=extract, n_samples=s.eval_samples, progress=progress, label=variant
+        )
         if not done.complete:
             warning = _degraded_warning(label, done.trained["step"], s)
             log.warning(f"aonet quickstart: WARNING: {warning}")
             warnings.append(warning)
         gens[label] = dirs.gen
         tables[f"{label} — test split"] = format_table(done.evaluation)
-        scores[label] = (done.evaluation["mean"]["iou"]["mean"], done.trained["step"], done.trained.get("elapsed_s"))
+        scores[label] = (
+            done.evaluation["mean"]["iou"]["mean"],
+            done.trained["step"],
+            done.trained.get("elapsed_s"),
+        )
 
     from aonet.data import ShapeNetDataset
     from aonet.report import write_report, write_shape_grids
@@ -123,9 +145,15 @@ def run_quickstart(out_dir: str | os.PathLike, settings: QuickstartSettings | No
     shapes = ShapeNetDataset(data, "test", n_points=1).models
     stage(f"rendering {len(shapes)} comparison grids")
     grids = write_shape_grids(out / "grids", data, shapes, gens)
-    md, page = write_report(out, title="aonet quickstart report", intro=_intro(s, out, cfg.train.batch_size, scores),
-                            tables=tables, grids=grids, extra=[f"Total time: {time.monotonic() - t0:.0f} s."],
-                            warnings=warnings)
+    md, page = write_report(
+        out,
+        title="aonet quickstart report",
+        intro=_intro(s, out, cfg.train.batch_size, scores),
+        tables=tables,
+        grids=grids,
+        extra=[f"Total time: {time.monotonic() - t0:.0f} s."],
+        warnings=warnings,
+    )
     stage(f"report: {page} (and {md})")
     for warning in warnings:  # repeated last, where a reader of the log looks
         log.warning(f"aonet quickstart: WARNING: {warning}")
@@ -148,9 +176,11 @@ def _check_folder(out: Path, s: QuickstartSettings) -> None:
         differ = [k for k in DATA_FIELDS if recorded.get(k) != wanted[k]]
         if differ:
             was = ", ".join(f"{k}={recorded.get(k)!r}" for k in differ)
-            raise AonetError(f"{out}: its data set was built with {was}; these settings ask "
-                             f"{', '.join(f'{k}={wanted[k]!r}' for k in differ)}: choose another --out (or delete "
-                             f"{out} to start over)")
+            raise AonetError(
+                f"{out}: its data set was built with {was}; these settings ask "
+                f"{', '.join(f'{k}={wanted[k]!r}' for k in differ)}: choose another --out (or delete "
+                f"{out} to start over)"
+            )
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(record, wanted)
 
@@ -168,19 +198,27 @@ def _train_config(s: QuickstartSettings, variant: str, data: Path) -> Config:
 
 
 def _degraded_warning(label: str, steps: int, s: QuickstartSettings) -> str:
-    return (f"'{label}' trained only {steps} of its {s.max_steps} steps: the {s.train_seconds:g} s "
-            f"safety limit stopped it (a busy or slow machine), so its result is degraded and not the demo's. "
-            f"Run the same command again to finish its training, or raise --train-seconds.")
+    return (
+        f"'{label}' trained only {steps} of its {s.max_steps} steps: the {s.train_seconds:g} s "
+        f"safety limit stopped it (a busy or slow machine), so its result is degraded and not the demo's. "
+        f"Run the same command again to finish its training, or raise --train-seconds."
+    )
 
 
 def _intro(s: QuickstartSettings, out: Path, batch_size: int, scores: dict[str, tuple]) -> list[str]:
     return [
         "A first look at aonet on a procedural data set (`aonet quickstart`): a small ONet with and without "
-        "self-attention in its encoder, each trained for a fixed number of steps (minutes on a CPU). The numbers say the pipeline works; "
+        "self-attention in its encoder, each trained for a fixed number of steps (minutes on a CPU). "
+        "The numbers say the pipeline works; "
         "they are not the paper's (which trains full-size models for days on real ShapeNet).",
         f"Data: {len(s.categories)} categories ({', '.join(s.categories)}), {s.shapes_per_category} shapes each, "
         f"{s.n_views} views at {s.img_size} px, split 70/10/20. Built in {out / 'data'}.",
         f"Models: {s.max_steps} training steps each (batch {batch_size}); "
-        + "; ".join(f"{k}: {v[1]} steps" + (f" in {v[2]:.0f} s" if v[2] is not None else "")
-                    + f", test mesh IoU {v[0]:.3f}" for k, v in scores.items()) + ".",
+        + "; ".join(
+            f"{k}: {v[1]} steps"
+            + (f" in {v[2]:.0f} s" if v[2] is not None else "")
+            + f", test mesh IoU {v[0]:.3f}"
+            for k, v in scores.items()
+        )
+        + ".",
     ]

@@ -130,7 +130,9 @@ class Reconstructor:
     # ----------------------------------------------------------------------------------------------- builders
 
     @classmethod
-    def from_run(cls, run_dir: str | os.PathLike, device: str | torch.device | None = None, **kwargs: Any) -> Reconstructor:
+    def from_run(
+        cls, run_dir: str | os.PathLike, device: str | torch.device | None = None, **kwargs: Any
+    ) -> Reconstructor:
         """A Reconstructor around one trained run (a folder with model.safetensors + config.json).
 
         Keyword arguments are those of the constructor (extract=, image=, ...). Loads the weights once.
@@ -140,11 +142,14 @@ class Reconstructor:
         run_dir = Path(run_dir)
         model = load_model(run_dir)
         cfg = read_config(run_dir)
-        return cls({SINGLE: model}, device=device, img_size=cfg.data.img_size, tau=cfg.train.threshold, **kwargs)
+        return cls(
+            {SINGLE: model}, device=device, img_size=cfg.data.img_size, tau=cfg.train.threshold, **kwargs
+        )
 
     @classmethod
-    def from_ensemble(cls, manifest: str | os.PathLike | dict, device: str | torch.device | None = None,
-                      **kwargs: Any) -> Reconstructor:
+    def from_ensemble(
+        cls, manifest: str | os.PathLike | dict, device: str | torch.device | None = None, **kwargs: Any
+    ) -> Reconstructor:
         """A routed per-category ensemble from a manifest (see `aonet.ensemble.load_manifest`).
 
         Each distinct run folder is loaded once, even when several categories share it.
@@ -173,7 +178,9 @@ class Reconstructor:
             unknown = [s for s in spec.categories if s not in router.categories]
             if unknown:
                 raise AonetError(f"ensemble: the router does not know categories {', '.join(unknown)}")
-        return cls(models, device=device, img_size=sizes, router=router, threshold=spec.threshold, tau=taus, **kwargs)
+        return cls(
+            models, device=device, img_size=sizes, router=router, threshold=spec.threshold, tau=taus, **kwargs
+        )
 
     # ----------------------------------------------------------------------------------------------- routing
 
@@ -223,24 +230,31 @@ class Reconstructor:
             size = self.router.img_size
             batch = images[ask].to(self.device)
             if batch.shape[-1] != size:
-                batch = torch.nn.functional.interpolate(batch, size=(size, size), mode="bilinear", antialias=True,
-                                                        align_corners=False)
+                batch = torch.nn.functional.interpolate(
+                    batch, size=(size, size), mode="bilinear", antialias=True, align_corners=False
+                )
             probs = self.router.predict(batch).cpu()  # (b, K)
             for row, i in zip(probs, ask, strict=True):
                 top_p, top_i = row.topk(min(3, len(row)))
-                top = [(self.router.categories[j], self.category_name(self.router.categories[j]), float(p))
-                       for p, j in zip(top_p.tolist(), top_i.tolist(), strict=True)]
+                top = [
+                    (self.router.categories[j], self.category_name(self.router.categories[j]), float(p))
+                    for p, j in zip(top_p.tolist(), top_i.tolist(), strict=True)
+                ]
                 best, confidence = top[0][0], top[0][2]
                 if SINGLE in self.models:
                     routes[i] = Route(SINGLE, "single", top)
                 elif confidence < self.threshold and "fallback" in self.models:
                     routes[i] = Route("fallback", "fallback", top)
                 elif best in self.models:
-                    routes[i] = Route(best, "router" if confidence >= self.threshold else "low-confidence", top)
+                    routes[i] = Route(
+                        best, "router" if confidence >= self.threshold else "low-confidence", top
+                    )
                 elif "fallback" in self.models:
                     routes[i] = Route("fallback", "fallback", top)
                 else:
-                    raise AonetError(f"router chose {top[0][1]} ({best}), which has no model and there is no fallback")
+                    raise AonetError(
+                        f"router chose {top[0][1]} ({best}), which has no model and there is no fallback"
+                    )
         return routes  # type: ignore[return-value]
 
     # ----------------------------------------------------------------------------------------------- stages
@@ -248,17 +262,24 @@ class Reconstructor:
     def prepare(self, image: ImageSource, *, name: str | None = None) -> tuple[torch.Tensor, ImageInfo]:
         """Decode and frame one input at the working size -> ((3, S, S) float tensor in [0, 1], ImageInfo)."""
         o = self.image
-        framed, info = prepare_image(image, size=self._work_size, foreground_ratio=o.foreground_ratio,
-                                     background=o.background, name=name, max_pixels=o.max_pixels,
-                                     first_frame=o.first_frame)
+        framed, info = prepare_image(
+            image,
+            size=self._work_size,
+            foreground_ratio=o.foreground_ratio,
+            background=o.background,
+            name=name,
+            max_pixels=o.max_pixels,
+            first_frame=o.first_frame,
+        )
         return to_tensor(framed), info
 
     def _model_input(self, images: torch.Tensor, key: str) -> torch.Tensor:
         size = self.img_size[key]
         images = images.to(self.device)
         if images.shape[-1] != size:
-            images = torch.nn.functional.interpolate(images, size=(size, size), mode="bilinear", antialias=True,
-                                                     align_corners=False)
+            images = torch.nn.functional.interpolate(
+                images, size=(size, size), mode="bilinear", antialias=True, align_corners=False
+            )
         return images
 
     @torch.inference_mode()
@@ -276,7 +297,9 @@ class Reconstructor:
 
     # ----------------------------------------------------------------------------------------------- public
 
-    def run(self, image: ImageSource, *, category: str | None = None, name: str | None = None) -> Reconstruction:
+    def run(
+        self, image: ImageSource, *, category: str | None = None, name: str | None = None
+    ) -> Reconstruction:
         """Reconstruct one image with full details (route, framed image, per-stage timings).
 
         Args:
@@ -294,7 +317,9 @@ class Reconstructor:
         """Reconstruct one image; returns the mesh in the normalised object frame (may be empty)."""
         return self.run(image, category=category).mesh
 
-    def reconstruct_batch(self, images: Sequence[ImageSource], *, category: str | None = None) -> list[trimesh.Trimesh]:
+    def reconstruct_batch(
+        self, images: Sequence[ImageSource], *, category: str | None = None
+    ) -> list[trimesh.Trimesh]:
         """Reconstruct several images, encoding them in one batch per model. Raises on the first bad image."""
         return [r.mesh for r in self.run_batch(images, categories=[category] * len(images), errors="raise")]
 
@@ -364,12 +389,19 @@ class Reconstructor:
                 synchronize(self.device)
                 extract_s = time.perf_counter() - t0
                 sec = stats.get("seconds", {})
-                timings = {"prepare": prepare_s, "route": route_s if self.router is not None else 0.0,
-                           "encode": encode_s, "extract": extract_s, "field": sec.get("field", 0.0),
-                           "marching_cubes": sec.get("marching_cubes", 0.0), "simplify": sec.get("simplify", 0.0)}
+                timings = {
+                    "prepare": prepare_s,
+                    "route": route_s if self.router is not None else 0.0,
+                    "encode": encode_s,
+                    "extract": extract_s,
+                    "field": sec.get("field", 0.0),
+                    "marching_cubes": sec.get("marching_cubes", 0.0),
+                    "simplify": sec.get("simplify", 0.0),
+                }
                 timings["total"] = prepare_s + timings["route"] + encode_s + extract_s
-                results[i] = Reconstruction(mesh=mesh, image=tensor, info=info, route=routes[j], timings=timings,
-                                            stats=stats)
+                results[i] = Reconstruction(
+                    mesh=mesh, image=tensor, info=info, route=routes[j], timings=timings, stats=stats
+                )
         return results  # type: ignore[return-value]
 
 
@@ -433,7 +465,9 @@ def reconstruct_files(
                 save_image(outcome.result.image, out / f"{stem}_input.png")
         except (AonetError, FileNotFoundError) as exc:
             outcome.error = str(exc).removeprefix(f"{path}: ")  # messages start with the file name already
-        except OSError as exc:  # writing this output failed (disk full, read-only, ...): go on with the others
+        except (
+            OSError
+        ) as exc:  # writing this output failed (disk full, read-only, ...): go on with the others
             from aonet.errors import describe_os_error
 
             outcome.error, outcome.os_errno = f"cannot write {describe_os_error(exc)}", exc.errno

@@ -52,7 +52,11 @@ def shape_grid(columns: Sequence[tuple[str, np.ndarray]], size: int = 160) -> np
 
     tiles = []
     for label, image in columns:
-        img = Image.fromarray(np.asarray(image, dtype=np.uint8)).convert("RGB").resize((size, size), Image.BILINEAR)
+        img = (
+            Image.fromarray(np.asarray(image, dtype=np.uint8))
+            .convert("RGB")
+            .resize((size, size), Image.BILINEAR)
+        )
         tile = _label(np.asarray(img), label)
         tiles += [tile, np.full((size, 4, 3), 255, np.uint8)]
     return np.concatenate(tiles[:-1], axis=1)
@@ -84,8 +88,14 @@ def write_shape_grids(
         columns = []
         first = Path(next(iter(generations.values())))
         inp = first / "input" / synset / f"{model}.png"
-        columns.append(("input", np.asarray(Image.open(inp).convert("RGB")) if inp.is_file()
-                        else np.full((size, size, 3), 255, np.uint8)))
+        columns.append(
+            (
+                "input",
+                np.asarray(Image.open(inp).convert("RGB"))
+                if inp.is_file()
+                else np.full((size, size, 3), 255, np.uint8),
+            )
+        )
         gt_file = Path(data_root) / synset / model / "model.off"
         gt = trimesh.load(gt_file, force="mesh", process=False) if gt_file.is_file() else None
         columns.append(("ground truth", render_mesh(gt, size)))
@@ -126,16 +136,24 @@ def write_report(
     md = [f"# {title}", "", *[f"> **Warning:** {w}\n" for w in warnings], *[p + "\n" for p in intro]]
     for name, table in tables.items():
         md += [f"## {name}", "", table, ""]
-    md += [*[p + "\n" for p in extra], "## Reconstructions", "",
-           "Each row: input image | ground truth | each model's mesh (same fixed view).", ""]
+    md += [
+        *[p + "\n" for p in extra],
+        "## Reconstructions",
+        "",
+        "Each row: input image | ground truth | each model's mesh (same fixed view).",
+        "",
+    ]
     md += [f"![{Path(r).stem}]({r})" for r in rel]
     (out / "report.md").write_text("\n".join(md) + "\n")
 
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
-             "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
-             "td,th{border:1px solid #ccc;padding:3px 6px;text-align:right}td:first-child{text-align:left}"
-             "img{display:block;margin:6px 0}.warning{background:#fff3cd;border:1px solid #e0b000;padding:6px}"
-             "</style></head><body>", f"<h1>{html.escape(title)}</h1>"]
+    parts = [
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>",
+        "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
+        "td,th{border:1px solid #ccc;padding:3px 6px;text-align:right}td:first-child{text-align:left}"
+        "img{display:block;margin:6px 0}.warning{background:#fff3cd;border:1px solid #e0b000;padding:6px}"
+        "</style></head><body>",
+        f"<h1>{html.escape(title)}</h1>",
+    ]
     parts += [f"<p class='warning'><strong>Warning:</strong> {html.escape(w)}</p>" for w in warnings]
     parts += [f"<p>{html.escape(p)}</p>" for p in intro]
     for name, table in tables.items():
@@ -155,9 +173,13 @@ def _md_table_to_html(markdown: str) -> str:
     def flush() -> None:
         if rows:
             head, body = rows[0], rows[1:]
-            out.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>"
-                       + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body)
-                       + "</table>")
+            out.append(
+                "<table><tr>"
+                + "".join(f"<th>{html.escape(c)}</th>" for c in head)
+                + "</tr>"
+                + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body)
+                + "</table>"
+            )
             rows.clear()
 
     for line in markdown.splitlines():

@@ -41,7 +41,7 @@ __all__ = [
     "embed_shapes",
     "list_shapes",
     "model_embedder",
-    "nearest_neighbours",
+    "nearest_embeddings",
     "occupancy_grid",
     "occupancy_mesh",
     "oracle_nn",
@@ -106,7 +106,10 @@ def router_embedder(router_dir: str | os.PathLike, device: str | torch.device | 
 
 
 def list_shapes(
-    data_root: str | os.PathLike, split: str, categories: Sequence[str] | str | None = None, limit: int | None = None
+    data_root: str | os.PathLike,
+    split: str,
+    categories: Sequence[str] | str | None = None,
+    limit: int | None = None,
 ) -> list[Shape]:
     """The (synset, model) of a split in dataset order (the first `limit` per category if given)."""
     from aonet.data import ShapeNetDataset
@@ -122,7 +125,11 @@ def _view_files(model_dir: Path) -> list[Path]:
     from aonet.data.render import IMAGE_DIR
 
     folder = model_dir / IMAGE_DIR
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png")) if folder.is_dir() else []
+    files = (
+        sorted(p for p in folder.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+        if folder.is_dir()
+        else []
+    )
     if not files:
         raise FileNotFoundError(f"{folder}: no images")
     return files
@@ -171,7 +178,9 @@ def embed_shapes(
     return np.ascontiguousarray(embeddings, dtype=np.float32), np.asarray(owner, dtype=np.int64)
 
 
-def nearest_neighbours(queries: np.ndarray, keys: np.ndarray, *, chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
+def nearest_embeddings(
+    queries: np.ndarray, keys: np.ndarray, *, chunk: int = 8192
+) -> tuple[np.ndarray, np.ndarray]:
     """Cosine nearest neighbour of every query among the keys, in chunks of keys (memory Q x chunk).
 
     Args:
@@ -181,13 +190,14 @@ def nearest_neighbours(queries: np.ndarray, keys: np.ndarray, *, chunk: int = 81
     Returns:
         index (Q,) int64 of the nearest key (the first one on ties), similarity (Q,) float32 in [-1, 1].
     """
+
     def unit(x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float32)
         return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
     q, k = unit(queries), unit(keys)
     if len(k) == 0:
-        raise AonetError("nearest_neighbours: no keys to search")
+        raise AonetError("nearest_embeddings: no keys to search")
     best = np.full(len(q), -np.inf, dtype=np.float32)
     index = np.zeros(len(q), dtype=np.int64)
     for start in range(0, len(k), chunk):
@@ -254,7 +264,9 @@ def shape_mesh_bytes(model_dir: str | os.PathLike, resolution: int = 32) -> byte
     return trimesh.exchange.off.export_off(mesh, digits=7).encode()
 
 
-def _write_predictions(out: Path, pairs: Sequence[tuple[Shape, Shape]], data_root: Path, resolution: int) -> None:
+def _write_predictions(
+    out: Path, pairs: Sequence[tuple[Shape, Shape]], data_root: Path, resolution: int
+) -> None:
     """out/meshes/<test synset>/<test model>.off = the mesh bytes of each pair's training shape."""
     for (synset, model), (train_synset, train_model) in pairs:
         target = out / "meshes" / synset / f"{model}.off"
@@ -309,12 +321,15 @@ def retrieve(
     pool = list_shapes(root, train_split, categories if train_categories is None else train_categories)
     keys, owner = embed_shapes(embedder, root, pool, views=views, batch_size=batch_size)
     queries, _ = embed_shapes(embedder, root, tests, views=0, batch_size=batch_size)
-    index, similarity = nearest_neighbours(queries, keys)
+    index, similarity = nearest_embeddings(queries, keys)
     pairs = [(t, pool[owner[i]]) for t, i in zip(tests, index, strict=True)]
     out.mkdir(parents=True, exist_ok=True)
     _write_predictions(out, pairs, root, resolution)
-    _write_csv(out / "retrieval.csv", ("synset", "model", "train_synset", "train_model", "train_view_row", "cosine"),
-               [(*t, *r, int(i), float(s)) for (t, r), i, s in zip(pairs, index, similarity, strict=True)])
+    _write_csv(
+        out / "retrieval.csv",
+        ("synset", "model", "train_synset", "train_model", "train_view_row", "cosine"),
+        [(*t, *r, int(i), float(s)) for (t, r), i, s in zip(pairs, index, similarity, strict=True)],
+    )
     result = {"embedder": embedder.name, "data": str(root), "split": split, "train_split": train_split,
               "views": views, "n_test": len(tests), "n_train_shapes": len(pool), "n_train_images": len(keys),
               "pairs": pairs, "similarity": [float(s) for s in similarity]}  # fmt: skip
@@ -330,11 +345,15 @@ def _grids(root: Path, shapes: Sequence[Shape], resolution: int) -> np.ndarray:
     packed = []
     for synset, model in shapes:
         sample = load_sample_dir(root / synset / model)
-        packed.append(np.packbits(occupancy_grid(sample["points"], sample["occupancies"], resolution).ravel()))
+        packed.append(
+            np.packbits(occupancy_grid(sample["points"], sample["occupancies"], resolution).ravel())
+        )
     return np.stack(packed)
 
 
-def grid_shortlist(test_grids: np.ndarray, train_grids: np.ndarray, k: int, *, chunk: int = 512) -> np.ndarray:
+def grid_shortlist(
+    test_grids: np.ndarray, train_grids: np.ndarray, k: int, *, chunk: int = 512
+) -> np.ndarray:
     """The `k` training shapes of highest grid IoU for each test shape, in chunks of training shapes.
 
     Args:
@@ -355,7 +374,9 @@ def grid_shortlist(test_grids: np.ndarray, train_grids: np.ndarray, k: int, *, c
         union = test_count + train.sum(axis=1)[None, :] - inter
         grid_iou = np.where(union > 0, inter / np.maximum(union, 1.0), 0.0).astype(np.float32)
         iou_all = np.concatenate([best_iou, grid_iou], axis=1)
-        index_all = np.concatenate([best_index, start + np.broadcast_to(np.arange(len(train)), grid_iou.shape)], axis=1)
+        index_all = np.concatenate(
+            [best_index, start + np.broadcast_to(np.arange(len(train)), grid_iou.shape)], axis=1
+        )
         keep = np.argsort(-iou_all, axis=1, kind="stable")[:, :k]
         best_iou = np.take_along_axis(iou_all, keep, axis=1)
         best_index = np.take_along_axis(index_all, keep, axis=1)
@@ -414,7 +435,9 @@ def oracle_nn(
     position = {shape: j for j, shape in enumerate(pool)}
     outside = [f"{t[0]}/{t[1]} -> {r[0]}/{r[1]}" for t, r in (include or {}).items() if r not in position]
     if outside:
-        raise AonetError(f"oracle_nn: include names training shapes outside the {train_split!r} pool ({outside[0]})")
+        raise AonetError(
+            f"oracle_nn: include names training shapes outside the {train_split!r} pool ({outside[0]})"
+        )
     candidates = grid_shortlist(_grids(root, tests, grid), _grids(root, pool, grid), shortlist)
 
     @functools.lru_cache(maxsize=cache)
@@ -427,14 +450,19 @@ def oracle_nn(
         sample = load_sample_dir(root / shape[0] / shape[1])
         listed = [int(j) for j in candidates[t]]
         extra = [position[include[shape]]] if include and shape in include else []
-        scored = [(j, _exact_iou(mesh_of(j), sample["points"], sample["occupancies"])) for j in dict.fromkeys(listed + extra)]
+        scored = [
+            (j, _exact_iou(mesh_of(j), sample["points"], sample["occupancies"]))
+            for j in dict.fromkeys(listed + extra)
+        ]
         best, best_iou = max(scored, key=lambda s: -1.0 if np.isnan(s[1]) else s[1])
         pairs.append((shape, pool[best]))
         ious.append(best_iou)
         rows.append((*shape, *pool[best], best_iou, listed.index(best) if best in listed else -1))
     out.mkdir(parents=True, exist_ok=True)
     _write_predictions(out, pairs, root, resolution)
-    _write_csv(out / "oracle.csv", ("synset", "model", "train_synset", "train_model", "iou", "shortlist_rank"), rows)
+    _write_csv(
+        out / "oracle.csv", ("synset", "model", "train_synset", "train_model", "iou", "shortlist_rank"), rows
+    )
     result = {"data": str(root), "split": split, "train_split": train_split, "shortlist": shortlist, "grid": grid,
               "n_test": len(tests), "n_train_shapes": len(pool), "pairs": pairs, "iou": ious}  # fmt: skip
     atomic_write_json(out / "oracle.json", result)

@@ -60,9 +60,12 @@ class Router(nn.Module):
             raise AonetError(f"a router needs at least 2 categories, got {config.categories}")
         self.config = config
         self.net = ResNetEncoder(
-            c_dim=len(config.categories), attention_layers=config.attention_layers,
-            attention_form=config.attention_form, attention_reduction=config.attention_reduction,  # type: ignore[arg-type]
-            width=config.width, blocks=config.blocks,
+            c_dim=len(config.categories),
+            attention_layers=config.attention_layers,
+            attention_form=config.attention_form,
+            attention_reduction=config.attention_reduction,  # type: ignore[arg-type]
+            width=config.width,
+            blocks=config.blocks,
         )
 
     @property
@@ -99,7 +102,9 @@ def save_router(router: Router, out_dir: str | os.PathLike, metrics: dict[str, A
     out_dir = Path(out_dir)
     cfg = json.loads(json.dumps(asdict(router.config)))
     state = {k: v.detach().cpu().contiguous() for k, v in router.state_dict().items()}
-    atomic_write_bytes(out_dir / WEIGHTS_FILE, st_save(state, metadata={"format": FORMAT, "config": json.dumps(cfg)}))
+    atomic_write_bytes(
+        out_dir / WEIGHTS_FILE, st_save(state, metadata={"format": FORMAT, "config": json.dumps(cfg)})
+    )
     atomic_write_json(out_dir / CONFIG_FILE, {"format": FORMAT, "config": cfg, "metrics": metrics or {}})
     return out_dir
 
@@ -144,11 +149,19 @@ def router_from_run(run_dir: str | os.PathLike, categories: list[str], names: di
 
     cfg = read_config(run_dir)
     m = cfg.model
-    router = Router(RouterConfig(
-        categories=categories, category_names=names, img_size=cfg.data.img_size, width=m.encoder_width,
-        blocks=tuple(m.encoder_blocks), attention_layers=tuple(m.attention_layers), attention_form=m.attention_form,
-        attention_reduction=m.attention_reduction, init_run=str(run_dir),
-    ))
+    router = Router(
+        RouterConfig(
+            categories=categories,
+            category_names=names,
+            img_size=cfg.data.img_size,
+            width=m.encoder_width,
+            blocks=tuple(m.encoder_blocks),
+            attention_layers=tuple(m.attention_layers),
+            attention_form=m.attention_form,
+            attention_reduction=m.attention_reduction,
+            init_run=str(run_dir),
+        )
+    )
     encoder = load_model(run_dir).encoder
     state = {k: v for k, v in encoder.state_dict().items() if not k.startswith("fc.")}
     missing, unexpected = router.net.load_state_dict(state, strict=False)
@@ -176,13 +189,17 @@ class RouterReport:
         lines = [f"{'category':<{width}}  {'n':>5}  {'top-1':>6}"]
         for name, acc in self.per_category.items():
             lines.append(f"{name:<{width}}  {self.counts[name]:>5}  {acc:>6.3f}")
-        lines.append(f"{'mean (classes)':<{width}}  {sum(self.counts.values()):>5}  {self.mean_category_accuracy:>6.3f}")
+        lines.append(
+            f"{'mean (classes)':<{width}}  {sum(self.counts.values()):>5}  {self.mean_category_accuracy:>6.3f}"
+        )
         lines.append(f"{'all images':<{width}}  {sum(self.counts.values()):>5}  {self.accuracy:>6.3f}")
         return "\n".join(lines)
 
 
 @torch.inference_mode()
-def evaluate_router(router: Router, loader: Any, device: torch.device) -> tuple[float, dict, dict, list[list[int]]]:
+def evaluate_router(
+    router: Router, loader: Any, device: torch.device
+) -> tuple[float, dict, dict, list[list[int]]]:
     """(accuracy, per-category accuracy by name, counts by name, confusion) over a loader of dataset items."""
     router.eval()
     k = len(router.categories)
@@ -249,34 +266,68 @@ def train_router(
         router = router_from_run(init_run, cats, names)
         freeze = True if freeze is None else freeze
     else:
-        router = Router(RouterConfig(categories=cats, category_names=names, img_size=img_size, width=width,
-                                     blocks=tuple(blocks)))
+        router = Router(
+            RouterConfig(
+                categories=cats, category_names=names, img_size=img_size, width=width, blocks=tuple(blocks)
+            )
+        )
         freeze = bool(freeze)
     size = router.img_size
-    train_ds = ShapeNetDataset(data_root, "train", cats, img_size=size, n_points=1, seed=seed, random_view=True)
-    test_ds = ShapeNetDataset(data_root, "test", cats, img_size=size, n_points=1, seed=seed, random_view=False)
+    train_ds = ShapeNetDataset(
+        data_root, "train", cats, img_size=size, n_points=1, seed=seed, random_view=True
+    )
+    test_ds = ShapeNetDataset(
+        data_root, "test", cats, img_size=size, n_points=1, seed=seed, random_view=False
+    )
     if len(test_ds) == 0:
         raise AonetError(f"{data_root}: the test split of {', '.join(cats)} is empty")
     router.to(dev)
     t_start = time.perf_counter()
     with threads.capped(MAX_THREADS):
-        loader = DataLoader(train_ds, batch_size=min(batch_size, len(train_ds)), shuffle=True, drop_last=True,
-                            num_workers=workers, generator=torch.Generator().manual_seed(seed))
-        step = _fit(router, loader, dev, freeze=freeze, steps=steps, lr=lr, weight_decay=weight_decay,
-                    progress=progress)
+        loader = DataLoader(
+            train_ds,
+            batch_size=min(batch_size, len(train_ds)),
+            shuffle=True,
+            drop_last=True,
+            num_workers=workers,
+            generator=torch.Generator().manual_seed(seed),
+        )
+        step = _fit(
+            router,
+            loader,
+            dev,
+            freeze=freeze,
+            steps=steps,
+            lr=lr,
+            weight_decay=weight_decay,
+            progress=progress,
+        )
         test_loader = DataLoader(test_ds, batch_size=batch_size, shuffle=False, num_workers=workers)
         accuracy, per_cat, counts, confusion = evaluate_router(router, test_loader, dev)
     report = RouterReport(
-        accuracy=accuracy, per_category=per_cat,
+        accuracy=accuracy,
+        per_category=per_cat,
         mean_category_accuracy=sum(per_cat.values()) / len(per_cat) if per_cat else 0.0,
-        counts=counts, confusion=confusion, steps=step, seconds=time.perf_counter() - t_start,
+        counts=counts,
+        confusion=confusion,
+        steps=step,
+        seconds=time.perf_counter() - t_start,
     )
     save_router(router.cpu(), out_dir, metrics={"test": asdict(report), "freeze": freeze, "seed": seed})
     return report
 
 
-def _fit(router: Router, loader: Any, device: torch.device, *, freeze: bool, steps: int, lr: float,
-         weight_decay: float, progress: bool) -> int:
+def _fit(
+    router: Router,
+    loader: Any,
+    device: torch.device,
+    *,
+    freeze: bool,
+    steps: int,
+    lr: float,
+    weight_decay: float,
+    progress: bool,
+) -> int:
     """Adam on cross-entropy for `steps` steps over `loader` (reshuffled each epoch); only the final linear layer
     with `freeze` (BatchNorm statistics frozen too). Returns the steps taken."""
     from tqdm import tqdm

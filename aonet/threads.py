@@ -5,8 +5,9 @@ after each region libgomp's worker threads spin for GOMP_SPINCOUNT iterations (d
 aonet runs thousands of short regions (4,096-point decoder chunks x layers), so while another process holds a core
 the spinning workers fight it and every region waits for a descheduled thread. A shorter spin
 (GOMP_SPINCOUNT=10,000, OMP_WAIT_POLICY=PASSIVE) helps on a loaded machine but slows every idle path (sleeping
-workers are woken through the kernel at every region). So the spin stays at libgomp's own value, pinned explicitly, and the thread
-count does the work: with one thread there are no worker threads to spin. Two levers, acting at different times:
+workers are woken through the kernel at every region). So the spin stays at libgomp's own value, pinned
+explicitly, and the thread count does the work: with one thread there are no worker threads to spin. Two levers,
+acting at different times:
 
 1. `configure_environment()` — before torch loads (libgomp reads its variables once, when it is loaded): sets
    GOMP_SPINCOUNT=300000 unless the user set OMP_WAIT_POLICY, GOMP_SPINCOUNT or KMP_BLOCKTIME (Intel OpenMP)
@@ -65,8 +66,9 @@ def _mode(environ: dict[str, str] | os._Environ) -> str | int:
     return "auto"
 
 
-def configure_environment(environ: dict[str, str] | os._Environ | None = None,
-                          modules: dict[str, object] | None = None) -> str:
+def configure_environment(
+    environ: dict[str, str] | os._Environ | None = None, modules: dict[str, object] | None = None
+) -> str:
     """Choose libgomp's wait policy through the environment, if it is not too late; returns what was decided.
 
     Args:
@@ -108,7 +110,9 @@ def parse_cpu_ticks(stat_text: str) -> tuple[int, int]:
     raise ValueError("no 'cpu ' line in /proc/stat")
 
 
-def free_cores(busy_ticks: float, own_seconds: float, wall_seconds: float, ncpu: int, hz: float = 100.0) -> float:
+def free_cores(
+    busy_ticks: float, own_seconds: float, wall_seconds: float, ncpu: int, hz: float = 100.0
+) -> float:
     """Cores that other processes left free over an interval, in [0, ncpu].
 
     Args:
@@ -161,8 +165,16 @@ class ThreadPolicy:
             process's CPU seconds; hz: clock ticks per second of /proc/stat.
     """
 
-    def __init__(self, *, limit: int | None = None, read_stat=_read_stat, clock=time.monotonic,
-                 cpu_time=time.process_time, hz: float | None = None, spin: str = "not configured"):
+    def __init__(
+        self,
+        *,
+        limit: int | None = None,
+        read_stat=_read_stat,
+        clock=time.monotonic,
+        cpu_time=time.process_time,
+        hz: float | None = None,
+        spin: str = "not configured",
+    ):
         self.ncpu = cpu_count()
         self.limit = max(1, limit or self.ncpu)
         self.spin = spin
@@ -269,7 +281,9 @@ class ThreadPolicy:
             self._set, self._pending = target, None
             log.debug("aonet: %.1f cores free -> %d threads", free, target)
         elif target > self._set:
-            if self._pending is not None:  # the second sample in a row with more free cores: raise, to the lower
+            if (
+                self._pending is not None
+            ):  # the second sample in a row with more free cores: raise, to the lower
                 self._set, self._pending = min(self._pending, target), None
                 log.debug("aonet: %.1f cores free -> %d threads", free, self._set)
             else:

@@ -93,12 +93,31 @@ def run_variant(
     trained, retrained = _train(cfg, dirs.run, progress, tag)
     log.info(f"{tag}reconstructing the {split} split -> {dirs.gen}")
     overwrite = retrained or _options_changed(dirs.gen, extract, cfg.train.threshold, tag)
-    generate(dirs.run, cfg.data.root, split, dirs.gen, categories=categories, options=extract,
-             device=cfg.train.device, limit=limit, overwrite=overwrite, progress=progress)
+    generate(
+        dirs.run,
+        cfg.data.root,
+        split,
+        dirs.gen,
+        categories=categories,
+        options=extract,
+        device=cfg.train.device,
+        limit=limit,
+        overwrite=overwrite,
+        progress=progress,
+    )
     log.info(f"{tag}evaluating -> {dirs.eval}")
     rescore = _settings_changed(dirs.eval, cfg.data.root, split, n_samples, tag)
-    evaluation = evaluate(dirs.gen, cfg.data.root, split, dirs.eval, categories=categories, n_samples=n_samples,
-                          limit=limit, overwrite=rescore, progress=progress)
+    evaluation = evaluate(
+        dirs.gen,
+        cfg.data.root,
+        split,
+        dirs.eval,
+        categories=categories,
+        n_samples=n_samples,
+        limit=limit,
+        overwrite=rescore,
+        progress=progress,
+    )
     return VariantResult(dirs=dirs, trained=trained, evaluation=evaluation, retrained=retrained)
 
 
@@ -143,14 +162,19 @@ def _settings_changed(eval_dir: Path, data_root: str, split: str, n_samples: int
     rows = eval_dir / CSV_NAME
     if not rows.is_file() or rows.stat().st_size == 0:
         return False
-    wanted = evaluation_settings(data_root, split, n_samples=n_samples, seed=0, fscore_threshold=FSCORE_THRESHOLD)
+    wanted = evaluation_settings(
+        data_root, split, n_samples=n_samples, seed=0, fscore_threshold=FSCORE_THRESHOLD
+    )
     try:
         recorded = json.loads((eval_dir / SETTINGS_NAME).read_text())
     except (OSError, ValueError, UnicodeDecodeError):
         recorded = None
     if recorded == wanted:
         return False
-    was = "unrecorded settings" if not isinstance(recorded, dict) else ", ".join(
-        f"{k}={recorded.get(k)!r}" for k in sorted(wanted) if recorded.get(k) != wanted[k])
+    was = (
+        "unrecorded settings"
+        if not isinstance(recorded, dict)
+        else ", ".join(f"{k}={recorded.get(k)!r}" for k in sorted(wanted) if recorded.get(k) != wanted[k])
+    )
     log.info(f"{tag}{eval_dir} was scored with {was}: scoring every shape again")
     return True

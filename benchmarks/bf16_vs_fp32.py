@@ -22,7 +22,9 @@ import torch
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", default="/tmp/aonet_bf16")
     parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--shapes", type=int, default=4, help="test shapes to extract")
@@ -42,10 +44,26 @@ def main() -> None:
     root = Path(args.out)
     data, run = root / "data", root / "run"
     if not (data / "metadata.yaml").exists():
-        build_synthetic(data, ["chair", "airplane", "table"], 8, settings=BuildSettings(n_views=4, img_size=137, n_points=20000, n_surface=20000), progress=False)
-    cfg = apply_overrides(get_config("onet"), [
-        "train.amp=bf16", "train.batch_size=16", f"train.max_steps={args.steps}", f"train.validate_every={args.steps}",
-        f"train.checkpoint_every={args.steps}", "data.workers=2", "train.val_points=20000", "train.channels_last=true"])
+        build_synthetic(
+            data,
+            ["chair", "airplane", "table"],
+            8,
+            settings=BuildSettings(n_views=4, img_size=137, n_points=20000, n_surface=20000),
+            progress=False,
+        )
+    cfg = apply_overrides(
+        get_config("onet"),
+        [
+            "train.amp=bf16",
+            "train.batch_size=16",
+            f"train.max_steps={args.steps}",
+            f"train.validate_every={args.steps}",
+            f"train.checkpoint_every={args.steps}",
+            "data.workers=2",
+            "train.val_points=20000",
+            "train.channels_last=true",
+        ],
+    )
     cfg.data.root = str(data)
     if not (run / "model.safetensors").exists():
         t0 = time.time()
@@ -54,10 +72,13 @@ def main() -> None:
     model = aonet.load_model(run)
     ds = ShapeNetDataset(data, "test", img_size=cfg.data.img_size)
     points = np.random.default_rng(0).uniform(-0.55, 0.55, (100_000, 3))
-    variants = {"fp32": {}, "bf16 checked (the bf16 path)": {"bf16": True},
-                "bf16 checked, margin x4": {"bf16": True, "margin_factor": 4.0},
-                "bf16 checked + torch.compile": {"bf16": True, "compile": True},
-                "bf16 unchecked": {"bf16": True, "check_bf16": False}}
+    variants = {
+        "fp32": {},
+        "bf16 checked (the bf16 path)": {"bf16": True},
+        "bf16 checked, margin x4": {"bf16": True, "margin_factor": 4.0},
+        "bf16 checked + torch.compile": {"bf16": True, "compile": True},
+        "bf16 unchecked": {"bf16": True, "check_bf16": False},
+    }
     print("| shape | path | s per mesh | points | re-checked in fp32 | IoU vs fp32 mesh |")
     print("|---|---|---:|---:|---:|---:|")
     for i in range(min(args.shapes, len(ds))):
@@ -70,10 +91,15 @@ def main() -> None:
             t0 = time.perf_counter()
             mesh, stats = extract_mesh(field)
             seconds = time.perf_counter() - t0
-            occ = inside(mesh.vertices, mesh.faces, points) if len(mesh.faces) else np.zeros(len(points), bool)
+            occ = (
+                inside(mesh.vertices, mesh.faces, points) if len(mesh.faces) else np.zeros(len(points), bool)
+            )
             reference = occ if reference is None else reference
-            print(f"| {ds.models[i][1]} | {name} | {seconds:.3f} | {stats['points_evaluated']} | "
-                  f"{field.points_rechecked} | {iou(occ, reference):.4f} |", flush=True)
+            print(
+                f"| {ds.models[i][1]} | {name} | {seconds:.3f} | {stats['points_evaluated']} | "
+                f"{field.points_rechecked} | {iou(occ, reference):.4f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

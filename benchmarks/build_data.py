@@ -95,7 +95,9 @@ def real_meshes(out: Path) -> tuple[list[float], float, str]:
     out.mkdir(parents=True, exist_ok=True)
     listing.write_text("".join(f"{root / n}\n" for n in names))
     cpu = time.process_time()
-    summary = build_dataset(listing, out / "data", settings=BuildSettings(up="z"), category="pybullet", progress=False)
+    summary = build_dataset(
+        listing, out / "data", settings=BuildSettings(up="z"), category="pybullet", progress=False
+    )
     cpu = time.process_time() - cpu
     return summary.shape_seconds, cpu / max(summary.built, 1), summary.report()
 
@@ -152,7 +154,8 @@ def main() -> None:
         wall = time.perf_counter() - start
         print(f"\n13 x 50 synthetic set, workers={args.workers}: {wall:.0f} s ({wall / 60:.1f} min) wall, "
               f"{summary.built} built, {len(summary.failed)} failed, "
-              f"{statistics.mean(summary.shape_seconds):.2f} s per shape in a worker   (load average {load()})")  # fmt: skip
+              f"{statistics.mean(summary.shape_seconds):.2f} s per shape in a worker "
+              f"(load average {load()})")  # fmt: skip
     if not args.out:
         shutil.rmtree(scratch, ignore_errors=True)
 

@@ -33,7 +33,14 @@ from pathlib import Path
 
 ROWS = ("photo -> mesh", "decoder 100k", "train step onet", "train step tiny", "eval_mesh", "build shape")
 POLICIES = {"today": {"AONET_THREADS": "off"}, "policy": {}}
-CLEAN = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME", "AONET_THREADS", "MKL_NUM_THREADS")
+CLEAN = (
+    "OMP_NUM_THREADS",
+    "OMP_WAIT_POLICY",
+    "GOMP_SPINCOUNT",
+    "KMP_BLOCKTIME",
+    "AONET_THREADS",
+    "MKL_NUM_THREADS",
+)
 
 
 # ------------------------------------------------------------------------------------------------ worker side
@@ -90,7 +97,9 @@ def _setup(quick: bool):
 
         def step():
             threads.adapt()
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(net(pts, images), occ, reduction="none")
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(
+                net(pts, images), occ, reduction="none"
+            )
             opt.zero_grad(set_to_none=True)
             loss.sum(-1).mean().backward()
             opt.step()
@@ -169,11 +178,17 @@ def stop(procs: list[subprocess.Popen]) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--quick", action="store_true", help="reps 1, smaller onet batch and 8 views (~3 min)")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="reps 1, smaller onet batch and 8 views (~3 min)"
+    )
     parser.add_argument("--reps", type=int, default=None, help="timed calls per row (default 3; --quick: 1)")
     parser.add_argument("--loads", default="0,1,2", help="busy loops beside aonet, per level")
-    parser.add_argument("--loop-limit", type=float, default=300.0, help="seconds after which a busy loop ends itself")
+    parser.add_argument(
+        "--loop-limit", type=float, default=300.0, help="seconds after which a busy loop ends itself"
+    )
     parser.add_argument("--worker", choices=tuple(POLICIES), help=argparse.SUPPRESS)
     args = parser.parse_args()
     reps = args.reps or (1 if args.quick else 3)
@@ -188,8 +203,13 @@ def main() -> None:
     t_start = time.perf_counter()
     try:
         for name, env in POLICIES.items():
-            workers[name] = subprocess.Popen(cmd + ["--worker", name], env={**base, **env}, text=True,
-                                             stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+            workers[name] = subprocess.Popen(
+                cmd + ["--worker", name],
+                env={**base, **env},
+                text=True,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+            )
         for name, w in workers.items():
             spins[name] = json.loads(w.stdout.readline())["spin"]
         for k, load in enumerate(int(x) for x in args.loads.split(",")):
@@ -212,9 +232,13 @@ def main() -> None:
             w.wait()
 
     loads = sorted({load for _, load in results})
-    print(f"cores {os.cpu_count()}, reps {reps}{' (quick)' if args.quick else ''}; today = {spins['today']}; "
-          f"policy = {spins['policy']}; seconds (x = / that policy's idle time)")
-    head = "| row | " + " | ".join(f"{p} {'alone' if n == 0 else f'beside {n}'}" for n in loads for p in POLICIES)
+    print(
+        f"cores {os.cpu_count()}, reps {reps}{' (quick)' if args.quick else ''}; today = {spins['today']}; "
+        f"policy = {spins['policy']}; seconds (x = / that policy's idle time)"
+    )
+    head = "| row | " + " | ".join(
+        f"{p} {'alone' if n == 0 else f'beside {n}'}" for n in loads for p in POLICIES
+    )
     print(head + " |")
     print("|---|" + "---:|" * (len(loads) * len(POLICIES)))
     for row in ROWS:
@@ -225,8 +249,11 @@ def main() -> None:
                 idle = results[(p, loads[0])][row]
                 cells.append(f"{t:.3f}" if n == loads[0] else f"{t:.3f} ({t / idle:.1f}x)")
         print(f"| {row} | " + " | ".join(cells) + " |")
-    print("| threads after the run | " + " | ".join(str(results[(p, n)]["threads"]) for n in loads for p in POLICIES)
-          + " |")
+    print(
+        "| threads after the run | "
+        + " | ".join(str(results[(p, n)]["threads"]) for n in loads for p in POLICIES)
+        + " |"
+    )
     if loads[0] == 0:
         worst = max(results[("policy", 0)][r] / results[("today", 0)][r] for r in ROWS)
         print(f"idle: policy / today, worst row {worst:.2f}x")

@@ -82,14 +82,20 @@ def _attention_peak(mode: str, batch: int) -> None:
 def attention_memory(batch: int) -> dict[str, float]:
     out = {}
     for mode in ("none", "fused", "naive"):
-        res = subprocess.run([sys.executable, __file__, "--child", mode, "--batch", str(batch)],
-                             capture_output=True, text=True, check=True)
+        res = subprocess.run(
+            [sys.executable, __file__, "--child", mode, "--batch", str(batch)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         out[mode] = json.loads(res.stdout.strip().splitlines()[-1])["peak_mib"]
     return out
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
@@ -100,7 +106,9 @@ def main() -> None:
     if args.child:
         _attention_peak(args.child, args.batch)
         return
-    print(f"torch {torch.__version__}, {args.threads} threads, CPU capability {torch.backends.cpu.get_cpu_capability()}")
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, CPU capability {torch.backends.cpu.get_cpu_capability()}"
+    )
     print(f"encoder forward+backward, 224 px, batch {args.batch}, median of {args.reps}")
     print("| encoder | fp32 s/step | bf16 autocast + channels_last s/step |")
     print("|---|---|---|")
@@ -109,9 +117,13 @@ def main() -> None:
         bf16 = time_encoder(attn, args.batch, args.reps, bf16=True)
         print(f"| {name} | {fp32:.2f} | {bf16:.2f} |")
     mem = attention_memory(args.memory_batch)
-    print(f"\npeak memory above the input, forward+backward of the layer1 attention block, batch {args.memory_batch}:")
-    print(f"  no attention (z*1): {mem['none']:.0f} MiB; fused SDPA: {mem['fused']:.0f} MiB; "
-          f"literal (B,N,N) softmax: {mem['naive']:.0f} MiB")
+    print(
+        f"\npeak memory above the input, forward+backward of the layer1 attention block, batch {args.memory_batch}:"
+    )
+    print(
+        f"  no attention (z*1): {mem['none']:.0f} MiB; fused SDPA: {mem['fused']:.0f} MiB; "
+        f"literal (B,N,N) softmax: {mem['naive']:.0f} MiB"
+    )
 
 
 if __name__ == "__main__":

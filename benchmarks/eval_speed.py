@@ -34,7 +34,9 @@ def timed(fn, reps: int) -> tuple[float, float]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--reps", type=int, default=7)
     parser.add_argument("--threads", type=int, default=2, help="torch threads (pykdtree / pcu use OpenMP)")
     parser.add_argument("--faces", type=int, default=10_000)
@@ -61,7 +63,9 @@ def main() -> None:
         "  nearest neighbours GT -> pred": lambda: G.nearest_neighbours(pointcloud, samples),
         "  inside test (grid + winding number)": lambda: G.inside(vertices, faces, points),
         "inside test, point by point (reference)": lambda: G.inside(vertices, faces, points, fast=False),
-        "surface metrics only (eval_pointcloud)": lambda: M.eval_pointcloud(samples, sample_normals, pointcloud, normals),
+        "surface metrics only (eval_pointcloud)": lambda: M.eval_pointcloud(
+            samples, sample_normals, pointcloud, normals
+        ),
     }
     print("| stage | median s | min s |")
     print("|---|---:|---:|")

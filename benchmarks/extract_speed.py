@@ -55,7 +55,9 @@ def mesh_iou(a, b, points: np.ndarray) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--chunks", default="4096,65536", help="decoder chunk sizes to try (first: main one)")
@@ -66,7 +68,9 @@ def main() -> None:
     torch.manual_seed(0)
     model = build_model(args.preset).eval()
     image = torch.rand(1, 3, 224, 224)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, preset {args.preset}, reps {args.reps}")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, preset {args.preset}, reps {args.reps}"
+    )
 
     with torch.inference_mode():
         model.encode(image)  # warm-up
@@ -78,7 +82,10 @@ def main() -> None:
     print("\ndecoder on 100k points (s, median):")
     print("| chunk | model.decode fp32 | model.decode bf16 autocast | folded fp32 | folded bf16 |")
     print("|---:|---:|---:|---:|---:|")
-    folded32, folded16 = FoldedDecoder(model.decoder, code), FoldedDecoder(model.decoder, code, dtype=torch.bfloat16)
+    folded32, folded16 = (
+        FoldedDecoder(model.decoder, code),
+        FoldedDecoder(model.decoder, code, dtype=torch.bfloat16),
+    )
 
     def unfolded(bf16: bool):
         def field(p):
@@ -120,16 +127,29 @@ def main() -> None:
     for chunk in chunks:
         for bf16 in (False, True):
             precision = "bf16" if bf16 else "fp32"
-            cases.append(("sphere+aonet", precision, chunk,
-                          lambda bf16=bf16: with_sphere_values(ModelField(model, code, bf16=bf16))))
-            cases.append(("sphere+unfolded", precision, chunk, lambda bf16=bf16: with_sphere_values(unfolded(bf16))))
+            cases.append(
+                (
+                    "sphere+aonet",
+                    precision,
+                    chunk,
+                    lambda bf16=bf16: with_sphere_values(ModelField(model, code, bf16=bf16)),
+                )
+            )
+            cases.append(
+                ("sphere+unfolded", precision, chunk, lambda bf16=bf16: with_sphere_values(unfolded(bf16)))
+            )
     chunk = chunks[0]
     cases.append(("shifted decoder", "fp32", chunk, lambda: ModelField(model, code)))
-    cases.append(("shifted decoder", "bf16", chunk, lambda: ModelField(model, code, bf16=True, check_bf16=False)))
+    cases.append(
+        ("shifted decoder", "bf16", chunk, lambda: ModelField(model, code, bf16=True, check_bf16=False))
+    )
     cases.append(("shifted decoder", "bf16 checked", chunk, lambda: ModelField(model, code, bf16=True)))
 
     print("\nper mesh (s, median over reps; 'per mesh' = encode + extract_mesh):")
-    print("| field | precision | chunk | points | rechecked fp32 | encode | field | mise | marching cubes | per mesh | IoU vs fp32 |")
+    print(
+        "| field | precision | chunk | points | rechecked fp32 | encode | field | mise | marching cubes "
+        "| per mesh | IoU vs fp32 |"
+    )
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     reference = {}
     for name, precision, chunk, make_field in cases:
@@ -143,14 +163,18 @@ def main() -> None:
             t_encode = time.perf_counter() - t0
             mesh, stats = extract_mesh(field, chunk=chunk)
             runs.append((t_encode, time.perf_counter() - t0, stats, mesh))
-        med = {k: statistics.median(r[2]["seconds"][k] for r in runs) for k in ("field", "mise", "marching_cubes")}
+        med = {
+            k: statistics.median(r[2]["seconds"][k] for r in runs)
+            for k in ("field", "mise", "marching_cubes")
+        }
         mesh = runs[-1][3]
         reference.setdefault((name, chunk), mesh)
         agreement = mesh_iou(mesh, reference[(name, chunk)], grid_points) if len(mesh.faces) else math.nan
         rechecked = getattr(field, "points_rechecked", 0) // (args.reps + 1)
         print(f"| {name} | {precision} | {chunk} | {runs[-1][2]['points_evaluated']} | {rechecked} | "
               f"{statistics.median(r[0] for r in runs):.3f} | {med['field']:.3f} | {med['mise']:.3f} | "
-              f"{med['marching_cubes']:.3f} | {statistics.median(r[1] for r in runs):.3f} | {agreement:.4f} |")  # fmt: skip
+              f"{med['marching_cubes']:.3f} | {statistics.median(r[1] for r in runs):.3f} | "
+              f"{agreement:.4f} |")  # fmt: skip
 
     # MISE bookkeeping alone (analytic sphere)
     t_med, t_min, (mesh, stats) = timed(lambda: extract_mesh(sphere_logits), args.reps)

@@ -67,12 +67,18 @@ METRICS = (("iou", "IoU ↑", 3), ("chamfer_l1_x10", "Chamfer-L1 ×10 ↓", 3), 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="/tmp/aonet_quality")
-    p.add_argument("--quick", action="store_true", help="the short setting of the docstring (explicit options still win)")
-    p.add_argument("--train-shapes", type=int, default=None, help="training shapes per category (default 100)")
+    p.add_argument(
+        "--quick", action="store_true", help="the short setting of the docstring (explicit options still win)"
+    )
+    p.add_argument(
+        "--train-shapes", type=int, default=None, help="training shapes per category (default 100)"
+    )
     p.add_argument("--val-shapes", type=int, default=None, help="validation shapes per category (default 10)")
     p.add_argument("--test-shapes", type=int, default=None, help="test shapes per category (default 40)")
     p.add_argument("--variants", default=None, help=f"comma list (default {DEFAULT_VARIANTS})")
-    p.add_argument("--retrieval-encoder", default="none", help="trained variant whose encoder embeds the images")
+    p.add_argument(
+        "--retrieval-encoder", default="none", help="trained variant whose encoder embeds the images"
+    )
     p.add_argument("--train-minutes", type=float, default=None, help="training time limit per variant (30)")
     p.add_argument("--steps", type=int, default=40_000, help="training step limit per variant")
     p.add_argument("--bootstrap", type=int, default=10_000, help="resamples of the paired intervals")
@@ -94,14 +100,18 @@ def check_variants(args: argparse.Namespace) -> list[str]:
 
     unknown = [v for v in args.variants if v not in VARIANTS and v not in BASELINES]
     if unknown:
-        sys.exit(f"--variants: unknown {', '.join(unknown)} (choose from {', '.join((*BASELINES, *VARIANTS))})")
+        sys.exit(
+            f"--variants: unknown {', '.join(unknown)} (choose from {', '.join((*BASELINES, *VARIANTS))})"
+        )
     trained = [v for v in args.variants if v not in BASELINES]
     if "retrieval" in args.variants and args.retrieval_encoder not in trained:
         trained.insert(0, args.retrieval_encoder)  # its run is needed; it is trained and scored too
     return trained
 
 
-def baseline_cell(kind: str, out: Path, data: Path, synsets: list[str], args: argparse.Namespace) -> dict[str, Any]:
+def baseline_cell(
+    kind: str, out: Path, data: Path, synsets: list[str], args: argparse.Namespace
+) -> dict[str, Any]:
     """Write the retrieval or oracle meshes for the test split and score them; cached in cells/all__<kind>.json."""
     from aonet.evaluate import evaluate
     from aonet.fileio import atomic_write_json
@@ -119,7 +129,9 @@ def baseline_cell(kind: str, out: Path, data: Path, synsets: list[str], args: ar
         include = ({tuple(t): tuple(r) for t, r in json.loads(retrieval.read_text())["pairs"]}
                    if retrieval.is_file() else None)  # fmt: skip
         picked = oracle_nn(data, gen_dir, categories=synsets, include=include)
-    summary = evaluate(gen_dir, data, "test", out / "eval" / f"all__{kind}", categories=synsets, progress=True)
+    summary = evaluate(
+        gen_dir, data, "test", out / "eval" / f"all__{kind}", categories=synsets, progress=True
+    )
     result = {"cell": f"all__{kind}", "variant": kind, "test": summary["categories"], "test_mean": summary["mean"],
               "val_iou": float("nan"), "n_train_shapes": picked["n_train_shapes"]}  # fmt: skip
     atomic_write_json(cell_file, result)
@@ -143,32 +155,53 @@ def paired_table(out: Path, cells: dict[str, Any], bootstrap: int) -> tuple[list
             va, vb, strata = paired_rows(rows[a], rows[b], metric)
             results[metric] = paired_difference(va, vb, strata, n_resamples=bootstrap)
         data[f"{a} - {b}"] = {m: r.as_dict() for m, r in results.items()}
-        cells_md = [f"{r.mean:+.3f} [{r.ci[0]:+.3f}, {r.ci[1]:+.3f}] ({r.p_value:.3g})" for r in results.values()]
+        cells_md = [
+            f"{r.mean:+.3f} [{r.ci[0]:+.3f}, {r.ci[1]:+.3f}] ({r.p_value:.3g})" for r in results.values()
+        ]
         iou = results["iou"]
-        lines.append(f"| {a} − {b} | " + " | ".join(cells_md) + f" | {iou.n} | {iou.sd:.3f} | {iou.correlation:.2f} |")
-    lines += ["", "Paired over the same test shapes: mean of the category means of per-shape differences a − b, "
-              f"[95% bootstrap interval resampling shapes within each category, {bootstrap} resamples], (two-sided "
-              "sign-flip permutation p-value). Chamfer: lower is better, so a negative Δ favours a. sd Δ IoU: "
-              "spread of the per-shape IoU differences; ρ IoU: correlation of the two variants' per-shape IoU. "
-              "The intervals cover test-shape sampling only, not the spread between training seeds."]
+        lines.append(
+            f"| {a} − {b} | " + " | ".join(cells_md) + f" | {iou.n} | {iou.sd:.3f} | {iou.correlation:.2f} |"
+        )
+    lines += [
+        "",
+        "Paired over the same test shapes: mean of the category means of per-shape differences a − b, "
+        f"[95% bootstrap interval resampling shapes within each category, {bootstrap} resamples], (two-sided "
+        "sign-flip permutation p-value). Chamfer: lower is better, so a negative Δ favours a. sd Δ IoU: "
+        "spread of the per-shape IoU differences; ρ IoU: correlation of the two variants' per-shape IoU. "
+        "The intervals cover test-shape sampling only, not the spread between training seeds.",
+    ]
     return lines, data
 
 
 def marginal_tables(cells: dict[str, Any], synsets: list[str]) -> list[str]:
     """Per-category test IoU of every variant, and the mean row of every metric."""
+
     def cell(est: dict[str, Any], digits: int = 3) -> str:
         ci = est.get("ci")
-        return f"{est['mean']:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else f"{est['mean']:.{digits}f}"
+        return (
+            f"{est['mean']:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
+            if ci
+            else f"{est['mean']:.{digits}f}"
+        )
 
-    lines = ["| category | " + " | ".join(cells) + " |", "|" + "|".join(["---"] + ["---:"] * len(cells)) + "|"]
+    lines = [
+        "| category | " + " | ".join(cells) + " |",
+        "|" + "|".join(["---"] + ["---:"] * len(cells)) + "|",
+    ]
     for s in synsets:
         name = next(iter(cells.values()))["test"][s]["name"]
         lines.append(f"| {name} | " + " | ".join(cell(c["test"][s]["iou"]) for c in cells.values()) + " |")
     lines.append("| **mean** | " + " | ".join(cell(c["test_mean"]["iou"]) for c in cells.values()) + " |")
-    lines += ["", "Cells: test mesh IoU, mean [95% bootstrap interval over the category's test shapes]; the mean row "
-              "is the mean of category means (its interval resamples within each category).", ""]
-    lines += ["| variant | " + " | ".join(label for _, label, _ in METRICS) + " |",
-              "|" + "|".join(["---"] + ["---:"] * len(METRICS)) + "|"]
+    lines += [
+        "",
+        "Cells: test mesh IoU, mean [95% bootstrap interval over the category's test shapes]; the mean row "
+        "is the mean of category means (its interval resamples within each category).",
+        "",
+    ]
+    lines += [
+        "| variant | " + " | ".join(label for _, label, _ in METRICS) + " |",
+        "|" + "|".join(["---"] + ["---:"] * len(METRICS)) + "|",
+    ]
     for v, c in cells.items():
         lines.append(f"| {v} | " + " | ".join(cell(c["test_mean"][m], d) for m, _, d in METRICS) + " |")
     return lines
@@ -210,23 +243,46 @@ def main(argv: list[str] | None = None) -> int:
                 generate_options=ExtractOptions(resolution0=32, upsampling_steps=1), limit=None, progress=True,
             )  # fmt: skip
         seconds[variant] = time.monotonic() - t
-        print(f"{variant}: {seconds[variant]:.0f} s, mean test IoU {cells[variant]['test_mean']['iou']['mean']:.3f}",
-              flush=True)
+        print(
+            f"{variant}: {seconds[variant]:.0f} s, mean test IoU {cells[variant]['test_mean']['iou']['mean']:.3f}",
+            flush=True,
+        )
     order = [v for v in (*BASELINES, *trained) if v in cells]
     cells = {v: cells[v] for v in order}
     paired_lines, paired = paired_table(out, cells, args.bootstrap)
-    lines = ["# Synthetic 13-category quality (CPU)", "",
-             f"{args.train_shapes} / {args.val_shapes} / {args.test_shapes} train / val / test shapes per category, "
-             f"all-class models, {args.train_minutes:g} min training each; total {time.monotonic() - t0:.0f} s "
-             f"({', '.join(f'{v} {s:.0f} s' for v, s in seconds.items())}).", "",
-             "## Paired differences", "", *paired_lines, "", "## Per variant", "", *marginal_tables(cells, synsets), ""]
+    lines = [
+        "# Synthetic 13-category quality (CPU)",
+        "",
+        f"{args.train_shapes} / {args.val_shapes} / {args.test_shapes} train / val / test shapes per category, "
+        f"all-class models, {args.train_minutes:g} min training each; total {time.monotonic() - t0:.0f} s "
+        f"({', '.join(f'{v} {s:.0f} s' for v, s in seconds.items())}).",
+        "",
+        "## Paired differences",
+        "",
+        *paired_lines,
+        "",
+        "## Per variant",
+        "",
+        *marginal_tables(cells, synsets),
+        "",
+    ]
     for variant in cells:
         summary = json.loads((out / "eval" / f"all__{variant}" / "summary.json").read_text())
         lines += [format_table(summary, title=f"{variant}"), ""]
     (out / "quality.md").write_text("\n".join(lines))
-    (out / "quality.json").write_text(json.dumps({"variants": {k: {"test": v["test"], "mean": v["test_mean"],
-                                                                   "val_iou": v["val_iou"]} for k, v in cells.items()},
-                                                  "paired": paired, "seconds": seconds}, indent=2))
+    (out / "quality.json").write_text(
+        json.dumps(
+            {
+                "variants": {
+                    k: {"test": v["test"], "mean": v["test_mean"], "val_iou": v["val_iou"]}
+                    for k, v in cells.items()
+                },
+                "paired": paired,
+                "seconds": seconds,
+            },
+            indent=2,
+        )
+    )
     print("\n".join(lines[: 8 + len(paired_lines)]))
     print(f"written: {out / 'quality.md'}")
     return 0

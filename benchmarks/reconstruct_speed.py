@@ -45,7 +45,9 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--reps", type=int, default=5)
     p.add_argument("--device", default="auto")
-    p.add_argument("--compile", action="store_true", help="also time the default path with --compile (torch.compile)")
+    p.add_argument(
+        "--compile", action="store_true", help="also time the default path with --compile (torch.compile)"
+    )
     args = p.parse_args()
 
     import torch
@@ -76,10 +78,14 @@ def main() -> None:
     t0 = time.perf_counter()
     first = rec.run(image)
     t_first = time.perf_counter() - t0
-    print(f"device {rec.device}, {torch.get_num_threads()} threads, model {args.run or args.preset + ' (random)'}")
-    print(f"cold start: imports {t_imports:.2f} s + load {t_load:.2f} s + first image {t_first:.2f} s "
-          f"= {t_imports + t_load + t_first:.2f} s  (mesh {len(first.mesh.faces):,} faces, "
-          f"{first.stats['points_evaluated']:,} points)")
+    print(
+        f"device {rec.device}, {torch.get_num_threads()} threads, model {args.run or args.preset + ' (random)'}"
+    )
+    print(
+        f"cold start: imports {t_imports:.2f} s + load {t_load:.2f} s + first image {t_first:.2f} s "
+        f"= {t_imports + t_load + t_first:.2f} s  (mesh {len(first.mesh.faces):,} faces, "
+        f"{first.stats['points_evaluated']:,} points)"
+    )
     variants = [("default", None, False), ("fp32 (--no-bf16)", False, False)]
     if args.compile:
         variants.append(("default + --compile", None, True))
@@ -90,11 +96,15 @@ def main() -> None:
         warm_up = time.perf_counter() - t0
         results = [rec.run(image) for _ in range(args.reps)]
         med = {k: statistics.median(r.timings[k] for r in results) for k in results[0].timings}
-        stages = ", ".join(f"{k} {med[k] * 1000:.0f} ms" for k in ("prepare", "encode", "field", "marching_cubes"))
-        print(f"warm {label}: {med['total']:.3f} s per image (median of {args.reps}; "
-              f"min {min(r.timings['total'] for r in results):.3f} s): {stages}, other extraction "
-              f"{(med['extract'] - med['field'] - med['marching_cubes']) * 1000:.0f} ms"
-              + (f"; first call {warm_up:.1f} s" if compile else ""))
+        stages = ", ".join(
+            f"{k} {med[k] * 1000:.0f} ms" for k in ("prepare", "encode", "field", "marching_cubes")
+        )
+        print(
+            f"warm {label}: {med['total']:.3f} s per image (median of {args.reps}; "
+            f"min {min(r.timings['total'] for r in results):.3f} s): {stages}, other extraction "
+            f"{(med['extract'] - med['field'] - med['marching_cubes']) * 1000:.0f} ms"
+            + (f"; first call {warm_up:.1f} s" if compile else "")
+        )
 
 
 if __name__ == "__main__":

@@ -92,8 +92,17 @@ class OnetStyleNetwork(nn.Module):
 # ------------------------------------------------------------------------------------------ timing
 
 
-def time_steps(model: nn.Module, *, batch: int, points: int, img: int, amp: str, channels_last: bool,
-               reps: int, warmup: int = 1) -> list[float]:
+def time_steps(
+    model: nn.Module,
+    *,
+    batch: int,
+    points: int,
+    img: int,
+    amp: str,
+    channels_last: bool,
+    reps: int,
+    warmup: int = 1,
+) -> list[float]:
     """Seconds per optimizer step (forward + loss + backward + Adam) for `reps` steps after `warmup`."""
     from aonet.training import occupancy_loss
 
@@ -104,7 +113,9 @@ def time_steps(model: nn.Module, *, batch: int, points: int, img: int, amp: str,
     if channels_last:
         images = images.contiguous(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
-    ctx = torch.autocast("cpu", dtype=torch.bfloat16) if amp == "bf16" else torch.autocast("cpu", enabled=False)
+    ctx = (
+        torch.autocast("cpu", dtype=torch.bfloat16) if amp == "bf16" else torch.autocast("cpu", enabled=False)
+    )
     times = []
     for i in range(warmup + reps):
         t = time.perf_counter()
@@ -127,13 +138,15 @@ def bench_models(args) -> dict[str, float]:
     results = {}
     # (name, model, amp, channels-last, compile, allocator). glibc's default allocator first; then
     # `keep_freed_memory()`, as `aonet.train` calls it, for the rest of the process (it cannot be undone).
-    cases = [("onet-style-fp32", "ref", "none", False, False, "default"),
-             ("aonet-fp32", "aonet", "none", False, False, "default"),
-             ("aonet-bf16-cl", "aonet", "bf16", True, False, "default"),
-             ("onet-style-fp32 +keep-freed", "ref", "none", False, False, "keep-freed"),
-             ("aonet-fp32 +keep-freed", "aonet", "none", False, False, "keep-freed"),
-             ("aonet-bf16 +keep-freed", "aonet", "bf16", False, False, "keep-freed"),
-             ("aonet-bf16-cl +keep-freed", "aonet", "bf16", True, False, "keep-freed")]
+    cases = [
+        ("onet-style-fp32", "ref", "none", False, False, "default"),
+        ("aonet-fp32", "aonet", "none", False, False, "default"),
+        ("aonet-bf16-cl", "aonet", "bf16", True, False, "default"),
+        ("onet-style-fp32 +keep-freed", "ref", "none", False, False, "keep-freed"),
+        ("aonet-fp32 +keep-freed", "aonet", "none", False, False, "keep-freed"),
+        ("aonet-bf16 +keep-freed", "aonet", "bf16", False, False, "keep-freed"),
+        ("aonet-bf16-cl +keep-freed", "aonet", "bf16", True, False, "keep-freed"),
+    ]
     if args.compile:
         cases.append(("aonet-bf16-cl-compile +keep-freed", "aonet", "bf16", True, True, "keep-freed"))
     for name, kind, amp, cl, comp, allocator in cases:
@@ -151,9 +164,11 @@ def bench_models(args) -> dict[str, float]:
         t0 = time.perf_counter()
         times = time_steps(fwd, amp=amp, channels_last=cl, warmup=2 if comp else 1, **shape)
         results[name] = min(times)
-        print(f"{name:34s} {results[name]:7.2f} s/step min, {statistics.median(times):7.2f} median  (runs: "
-              f"{', '.join(f'{t:.2f}' for t in times)}; total incl. warm-up {time.perf_counter() - t0:.0f} s)",
-              flush=True)
+        print(
+            f"{name:34s} {results[name]:7.2f} s/step min, {statistics.median(times):7.2f} median  (runs: "
+            f"{', '.join(f'{t:.2f}' for t in times)}; total incl. warm-up {time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
     return results
 
 
@@ -166,8 +181,18 @@ def bench_data(args) -> float:
 
     root = Path(args.data_root) if args.data_root else Path(tempfile.gettempdir()) / "aonet_bench_data"
     if not (root / "metadata.yaml").is_file():
-        print(f"building a synthetic set at {root} (137 px, 24 views, 100k points: ONet's sizes) ...", flush=True)
-        build_synthetic(root, ["chair", "table", "car", "airplane"], 8, settings=BuildSettings(n_views=24, img_size=137, n_points=100_000, n_surface=10_000), workers=1, progress=False)
+        print(
+            f"building a synthetic set at {root} (137 px, 24 views, 100k points: ONet's sizes) ...",
+            flush=True,
+        )
+        build_synthetic(
+            root,
+            ["chair", "table", "car", "airplane"],
+            8,
+            settings=BuildSettings(n_views=24, img_size=137, n_points=100_000, n_surface=10_000),
+            workers=1,
+            progress=False,
+        )
     ds = ShapeNetDataset(root, "train", img_size=args.img, n_points=args.points, random_view=True)
     n_batches = max(2, args.data_batches)
     sampler = StepBatchSampler(len(ds), args.batch, 0, 0, n_batches + 1)
@@ -180,7 +205,9 @@ def bench_data(args) -> float:
     for _ in range(n_batches):
         next(loader)
     rate = n_batches * args.batch / (time.perf_counter() - t)
-    print(f"data pipeline: {rate:.1f} samples/s with {args.workers} worker(s) ({len(ds)} train shapes at {root})")
+    print(
+        f"data pipeline: {rate:.1f} samples/s with {args.workers} worker(s) ({len(ds)} train shapes at {root})"
+    )
     return rate
 
 
@@ -192,7 +219,13 @@ def loss_curves(steps: int) -> dict[str, list[float]]:
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "data"
-        build_synthetic(root, ["chair", "table"], 6, settings=BuildSettings(n_views=4, img_size=64, n_points=5000, n_surface=1000), progress=False)
+        build_synthetic(
+            root,
+            ["chair", "table"],
+            6,
+            settings=BuildSettings(n_views=4, img_size=64, n_points=5000, n_surface=1000),
+            progress=False,
+        )
         curves = {}
         for name, amp, cl in (("fp32", "none", False), ("bf16-cl", "bf16", True)):
             cfg = get_config("tiny")
@@ -233,8 +266,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     load = os.getloadavg()
-    print(f"torch {torch.__version__}, {args.threads} threads, load average {load[0]:.1f} {load[1]:.1f} "
-          f"{load[2]:.1f} (the machine may be shared)", flush=True)
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, load average {load[0]:.1f} {load[1]:.1f} "
+        f"{load[2]:.1f} (the machine may be shared)",
+        flush=True,
+    )
     out: dict = {"load_average": load, "threads": args.threads, "torch": torch.__version__}
     out["step_s"] = bench_models(args)
     steps = out["step_s"]
@@ -246,15 +282,19 @@ def main(argv: list[str] | None = None) -> int:
         fastest = min(steps.values())
         model_rate = args.batch / fastest
         out["model_samples_per_s"] = model_rate
-        print(f"  data / model rate: {out['data_samples_per_s'] / model_rate:.1f}x "
-              f"(model {model_rate:.1f} samples/s on its fastest path; target >= 2x)")
+        print(
+            f"  data / model rate: {out['data_samples_per_s'] / model_rate:.1f}x "
+            f"(model {model_rate:.1f} samples/s on its fastest path; target >= 2x)"
+        )
     if args.curve:
         curves = loss_curves(args.curve)
         worst, ok = compare_curves(curves)
         out["curves"], out["curve_max_rel_diff"] = curves, worst
-        print(f"loss curves over {args.curve} tiny steps: fp32 {curves['fp32'][0]:.1f} -> {curves['fp32'][-1]:.1f}, "
-              f"bf16-cl {curves['bf16-cl'][0]:.1f} -> {curves['bf16-cl'][-1]:.1f}; max relative difference of "
-              f"50-step means {worst:.3f} ({'OK' if ok else 'ABOVE'} 0.1)")
+        print(
+            f"loss curves over {args.curve} tiny steps: fp32 {curves['fp32'][0]:.1f} -> {curves['fp32'][-1]:.1f}, "
+            f"bf16-cl {curves['bf16-cl'][0]:.1f} -> {curves['bf16-cl'][-1]:.1f}; max relative difference of "
+            f"50-step means {worst:.3f} ({'OK' if ok else 'ABOVE'} 0.1)"
+        )
     load = os.getloadavg()
     print(f"load average at the end: {load[0]:.1f} {load[1]:.1f} {load[2]:.1f}")
     if args.json:

@@ -39,12 +39,24 @@ def run_cli(argv: list[str], capsys) -> CliResult:
     return CliResult(code, out.out, out.err)
 
 
-def run_cli_subprocess(argv: list[str], *, timeout: float = 120, env: dict | None = None,
-                       cwd: str | os.PathLike | None = None) -> CliResult:
+def run_cli_subprocess(
+    argv: list[str], *, timeout: float = 120, env: dict | None = None, cwd: str | os.PathLike | None = None
+) -> CliResult:
     """`python -m aonet ARGV` in a fresh process (this checkout's code first on the path)."""
-    full_env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", **(env or {})}
-    proc = subprocess.run([sys.executable, "-m", "aonet", *map(str, argv)], capture_output=True, text=True,
-                          timeout=timeout, env=full_env, cwd=cwd or REPO, stdin=subprocess.DEVNULL)
+    full_env = {
+        **os.environ,
+        "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+        **(env or {}),
+    }
+    proc = subprocess.run(
+        [sys.executable, "-m", "aonet", *map(str, argv)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=full_env,
+        cwd=cwd or REPO,
+        stdin=subprocess.DEVNULL,
+    )
     return CliResult(proc.returncode, proc.stdout, proc.stderr)
 
 
@@ -71,5 +83,8 @@ def tree_hash(path: str | os.PathLike) -> dict[str, str]:
         return {}
     if root.is_file():
         return {root.name: hashlib.sha256(root.read_bytes()).hexdigest()}
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }

@@ -67,7 +67,9 @@ def synthetic_data(tmp_path_factory) -> Callable[..., Path]:
         key = (tuple(categories), shapes_per_category, tuple(sorted(settings.items())))
         if key not in built:
             root = tmp_path_factory.mktemp("synthetic")
-            build_synthetic(root, list(categories), shapes_per_category, BuildSettings(**settings), progress=False)
+            build_synthetic(
+                root, list(categories), shapes_per_category, BuildSettings(**settings), progress=False
+            )
             built[key] = root
         return built[key]
 
@@ -137,7 +139,11 @@ def pytest_collection_modifyitems(config, items) -> None:
         name = getattr(item, "originalname", None) or item.name.split("[")[0]
         e2e = stem in E2E and (listed is None or name in listed)
         item.add_marker(pytest.mark.e2e if e2e else pytest.mark.unit)
-    stale = sorted(f"{stem}::{name}" for stem, module in modules.items() for name in E2E.get(stem) or ()
-                   if module is not None and not hasattr(module, name))
+    stale = sorted(
+        f"{stem}::{name}"
+        for stem, module in modules.items()
+        for name in E2E.get(stem) or ()
+        if module is not None and not hasattr(module, name)
+    )
     if stale:
         raise pytest.UsageError(f"tests/conftest.py E2E names tests that do not exist: {', '.join(stale)}")

@@ -30,7 +30,17 @@ from aonet.errors import EXIT_OS, EXIT_PARTIAL, EXIT_USAGE
 
 FAST = ["--resolution0", "8", "--upsampling-steps", "1", "--device", "cpu"]
 """Coarse extraction (17^3 lattice): milliseconds per mesh."""
-SMALL_BUILD = ["--views", "1", "--img-size", "32", "--points", "1000", "--surface-points", "500", "--no-progress"]
+SMALL_BUILD = [
+    "--views",
+    "1",
+    "--img-size",
+    "32",
+    "--points",
+    "1000",
+    "--surface-points",
+    "500",
+    "--no-progress",
+]
 
 
 def photo(colour=(200, 30, 30)) -> np.ndarray:
@@ -50,7 +60,13 @@ def world(tmp_path_factory) -> dict[str, Path]:
     aonet.save_model(model, root / "run", config=get_config("tiny"))
     from aonet.data import BuildSettings, build_synthetic
 
-    build_synthetic(root / "data", ["chair"], 2, settings=BuildSettings(n_views=1, img_size=32, n_points=1000, n_surface=500), progress=False)
+    build_synthetic(
+        root / "data",
+        ["chair"],
+        2,
+        settings=BuildSettings(n_views=1, img_size=32, n_points=1000, n_surface=500),
+        progress=False,
+    )
     images = root / "images"
     images.mkdir()
     for name, colour in (("a", (200, 30, 30)), ("b", (30, 30, 200)), ("c", (30, 160, 30))):
@@ -62,10 +78,19 @@ def world(tmp_path_factory) -> dict[str, Path]:
     trimesh.creation.box(extents=(1.0, 2.0, 0.5)).export(meshes / "box.obj")
     trimesh.creation.icosphere(subdivisions=1).export(meshes / "ball.ply")
     (root / "a_file").write_text("not a folder\n")
-    code = run_cli_plain(["reconstruct", images / "a.png", "-o", root / "earlier", "--run", root / "run", *FAST])
+    code = run_cli_plain(
+        ["reconstruct", images / "a.png", "-o", root / "earlier", "--run", root / "run", *FAST]
+    )
     assert code == 0 and (root / "earlier" / "a.obj").is_file()
-    return {"root": root, "run": root / "run", "data": root / "data", "images": images, "meshes": root / "meshes",
-            "file": root / "a_file", "earlier": root / "earlier"}
+    return {
+        "root": root,
+        "run": root / "run",
+        "data": root / "data",
+        "images": images,
+        "meshes": root / "meshes",
+        "file": root / "a_file",
+        "earlier": root / "earlier",
+    }
 
 
 def run_cli_plain(argv: list) -> int:
@@ -76,7 +101,10 @@ def run_cli_plain(argv: list) -> int:
 
 def fill(argv: list[str], world: dict[str, Path], tmp_path: Path) -> list[str]:
     """Replace {run}, {data}, {img}, {images}, {meshes}, {file}, {earlier}, {out} placeholders."""
-    names = {k: str(v) for k, v in world.items()} | {"img": str(world["images"] / "a.png"), "out": str(tmp_path / "out")}
+    names = {k: str(v) for k, v in world.items()} | {
+        "img": str(world["images"] / "a.png"),
+        "out": str(tmp_path / "out"),
+    }
     return [a.format(**names) for a in argv]
 
 
@@ -158,16 +186,30 @@ def test_bad_option_is_refused_before_anything_runs(argv, option, world, tmp_pat
 def test_lattice_bound_names_both_options(world, tmp_path, capsys):
     """Each option in range, together too fine: 512 * 2**2 = 2048 cells per axis."""
     for argv in (GEN, REC):
-        result = run_cli(fill(argv + ["--resolution0", "512", "--upsampling-steps", "2"], world, tmp_path), capsys)
+        result = run_cli(
+            fill(argv + ["--resolution0", "512", "--upsampling-steps", "2"], world, tmp_path), capsys
+        )
         assert_clean_failure(result, EXIT_USAGE, "--resolution0 512", "--upsampling-steps 2", "1024")
 
 
 # ------------------------------------------------------------------------------------------- config fields
 
-BAD_FIELDS = ["model.attention_reduction=0", "model.c_dim=0", "model.hidden_size=0", "model.n_blocks=0",
-              "model.encoder_width=0", "model.encoder_blocks=1,0,1,1", "model.attention_layers=0",
-              "train.lr=-1e-3", "train.lr=nan", "train.batch_size=0", "train.threshold=1", "train.betas=0.9,1.0",
-              "data.n_points=0", "data.img_size=0"]
+BAD_FIELDS = [
+    "model.attention_reduction=0",
+    "model.c_dim=0",
+    "model.hidden_size=0",
+    "model.n_blocks=0",
+    "model.encoder_width=0",
+    "model.encoder_blocks=1,0,1,1",
+    "model.attention_layers=0",
+    "train.lr=-1e-3",
+    "train.lr=nan",
+    "train.batch_size=0",
+    "train.threshold=1",
+    "train.betas=0.9,1.0",
+    "data.n_points=0",
+    "data.img_size=0",
+]
 
 
 @pytest.mark.parametrize("override", BAD_FIELDS)
@@ -176,8 +218,23 @@ def test_out_of_range_config_field_is_refused(override, world, tmp_path, capsys)
     attention_reduction=0 crashed. `--set` is checked before any file is written."""
     field = override.partition("=")[0]
     out = tmp_path / "run"
-    result = run_cli(["train", "--preset", "tiny+attn12", "--data", world["data"], "--out", out, "--max-steps", "1",
-                      "--no-progress", "--set", override], capsys)
+    result = run_cli(
+        [
+            "train",
+            "--preset",
+            "tiny+attn12",
+            "--data",
+            world["data"],
+            "--out",
+            out,
+            "--max-steps",
+            "1",
+            "--no-progress",
+            "--set",
+            override,
+        ],
+        capsys,
+    )
     line = assert_clean_failure(result, EXIT_USAGE, field)
     assert "must be" in line
     assert not out.exists()
@@ -211,12 +268,35 @@ def test_output_path_that_is_a_file(world, tmp_path, capsys):
     """EEXIST from mkdir: every command that writes a folder names it and exits EXIT_OS, no traceback."""
     file = str(world["file"])
     before = tree_hash(world["file"])
-    for argv in (["reconstruct", world["images"] / "a.png", "-o", file, "--run", world["run"], *FAST[:-2]],
-                 ["generate", "--run", world["run"], "--data", world["data"], "--split", "train", "--out", file,
-                  "--no-progress", *FAST[:4]],
-                 ["build-data", "--meshes", world["meshes"], "--out", file, *SMALL_BUILD],
-                 ["train", "--preset", "tiny", "--data", world["data"], "--out", file, "--max-steps", "1",
-                  "--no-progress"]):
+    for argv in (
+        ["reconstruct", world["images"] / "a.png", "-o", file, "--run", world["run"], *FAST[:-2]],
+        [
+            "generate",
+            "--run",
+            world["run"],
+            "--data",
+            world["data"],
+            "--split",
+            "train",
+            "--out",
+            file,
+            "--no-progress",
+            *FAST[:4],
+        ],
+        ["build-data", "--meshes", world["meshes"], "--out", file, *SMALL_BUILD],
+        [
+            "train",
+            "--preset",
+            "tiny",
+            "--data",
+            world["data"],
+            "--out",
+            file,
+            "--max-steps",
+            "1",
+            "--no-progress",
+        ],
+    ):
         result = run_cli(argv, capsys)
         line = assert_clean_failure(result, EXIT_OS, file)
         assert "a folder is needed" in line, line
@@ -226,7 +306,9 @@ def test_output_path_that_is_a_file(world, tmp_path, capsys):
 def test_output_path_below_a_file(world, tmp_path, capsys):
     """ENOTDIR: a part of the output path is a file."""
     out = world["file"] / "meshes"
-    result = run_cli(["reconstruct", world["images"] / "a.png", "-o", out, "--run", world["run"], *FAST], capsys)
+    result = run_cli(
+        ["reconstruct", world["images"] / "a.png", "-o", out, "--run", world["run"], *FAST], capsys
+    )
     line = assert_clean_failure(result, EXIT_OS, str(out))
     assert "not a folder" in line
 
@@ -254,21 +336,58 @@ def _refuse_under(monkeypatch, folder: Path, code: int) -> None:
     monkeypatch.setattr(os, "open", open_)
 
 
-@pytest.mark.parametrize("code, words", [(errno.EROFS, "read-only file system"), (errno.EACCES, "permission denied"),
-                                         (errno.EPERM, "operation not permitted")])
+@pytest.mark.parametrize(
+    "code, words",
+    [
+        (errno.EROFS, "read-only file system"),
+        (errno.EACCES, "permission denied"),
+        (errno.EPERM, "operation not permitted"),
+    ],
+)
 def test_unwritable_output(code, words, world, tmp_path, monkeypatch, capsys):
     locked = tmp_path / "locked"
     locked.mkdir()
     (locked / "keep.txt").write_text("earlier output\n")
     before = tree_hash(locked)
     _refuse_under(monkeypatch, locked, code)
-    for argv in (["reconstruct", world["images"] / "a.png", "-o", locked / "new", "--run", world["run"], *FAST],
-                 ["reconstruct", world["images"] / "a.png", "-o", locked, "--run", world["run"], *FAST],  # folder exists, file not
-                 ["generate", "--run", world["run"], "--data", world["data"], "--split", "train", "--out",
-                  locked / "gen", "--no-progress", *FAST[:4]],
-                 ["build-data", "--meshes", world["meshes"], "--out", locked / "ds", *SMALL_BUILD],
-                 ["train", "--preset", "tiny", "--data", world["data"], "--out", locked / "run", "--max-steps", "1",
-                  "--no-progress"]):
+    for argv in (
+        ["reconstruct", world["images"] / "a.png", "-o", locked / "new", "--run", world["run"], *FAST],
+        [
+            "reconstruct",
+            world["images"] / "a.png",
+            "-o",
+            locked,
+            "--run",
+            world["run"],
+            *FAST,
+        ],  # folder exists, file not
+        [
+            "generate",
+            "--run",
+            world["run"],
+            "--data",
+            world["data"],
+            "--split",
+            "train",
+            "--out",
+            locked / "gen",
+            "--no-progress",
+            *FAST[:4],
+        ],
+        ["build-data", "--meshes", world["meshes"], "--out", locked / "ds", *SMALL_BUILD],
+        [
+            "train",
+            "--preset",
+            "tiny",
+            "--data",
+            world["data"],
+            "--out",
+            locked / "run",
+            "--max-steps",
+            "1",
+            "--no-progress",
+        ],
+    ):
         result = run_cli(argv, capsys)
         line = assert_clean_failure(result, EXIT_OS, str(locked))
         assert words in line, line
@@ -277,7 +396,19 @@ def test_unwritable_output(code, words, world, tmp_path, monkeypatch, capsys):
 
 def test_verbose_shows_the_traceback(world, capsys):
     with pytest.raises(FileExistsError):
-        run_cli(["-v", "reconstruct", world["images"] / "a.png", "-o", world["file"], "--run", world["run"], *FAST], capsys)
+        run_cli(
+            [
+                "-v",
+                "reconstruct",
+                world["images"] / "a.png",
+                "-o",
+                world["file"],
+                "--run",
+                world["run"],
+                *FAST,
+            ],
+            capsys,
+        )
 
 
 def _disk_full_for(monkeypatch, *names: str) -> None:
@@ -309,7 +440,9 @@ def test_reconstruct_disk_full_for_one_file_goes_on(world, tmp_path, monkeypatch
     assert result.code == EXIT_PARTIAL and "Traceback" not in result.stderr, result.stderr
     assert sorted(p.name for p in out.iterdir()) == ["a.obj", "c.obj", "earlier.obj"]  # no temp file left
     failed = [line for line in result.stderr.splitlines() if "b.png" in line and "FAILED" not in line]
-    assert failed and str(out / "b.obj") in failed[0] and "no space left on device" in failed[0], result.stderr
+    assert failed and str(out / "b.obj") in failed[0] and "no space left on device" in failed[0], (
+        result.stderr
+    )
     assert "2 of 3 image(s)" in result.stdout
     assert tree_hash(out / "earlier.obj") == before
 
@@ -318,8 +451,19 @@ def test_reconstruct_disk_full_for_every_file(world, tmp_path, monkeypatch, caps
     """Nothing could be written: one error line naming the output folder and the cause, exit EXIT_OS."""
     out = tmp_path / "out"
     _disk_full_for(monkeypatch, ".obj")
-    result = run_cli(["reconstruct", world["images"] / "a.png", world["images"] / "b.png", "-o", out, "--run", world["run"], *FAST],
-                     capsys)
+    result = run_cli(
+        [
+            "reconstruct",
+            world["images"] / "a.png",
+            world["images"] / "b.png",
+            "-o",
+            out,
+            "--run",
+            world["run"],
+            *FAST,
+        ],
+        capsys,
+    )
     assert_clean_failure(result, EXIT_OS, str(out), "no space left on device (disk full)")
     assert [p.name for p in out.iterdir()] == []
 
@@ -335,11 +479,25 @@ def test_build_data_exits_partial_when_shapes_fail(world, tmp_path, monkeypatch,
         return real(file, *args, **kwargs)
 
     monkeypatch.setattr(np, "savez", savez)
-    result = run_cli(["build-data", "--synthetic", "--categories", "chair", "--shapes-per-category", "3", "--out",
-                      out, *SMALL_BUILD], capsys)
+    result = run_cli(
+        [
+            "build-data",
+            "--synthetic",
+            "--categories",
+            "chair",
+            "--shapes-per-category",
+            "3",
+            "--out",
+            out,
+            *SMALL_BUILD,
+        ],
+        capsys,
+    )
     assert result.code == EXIT_PARTIAL and "Traceback" not in result.stderr, result.stderr
     for name in ("chair_0001", "chair_0002"):
-        assert any(name in line and "No space left" in line for line in result.stdout.splitlines()), result.stdout
+        assert any(name in line and "No space left" in line for line in result.stdout.splitlines()), (
+            result.stdout
+        )
     assert "built 1, already done 0, failed 2 of 3" in result.stdout
     assert (out / "03001627" / "chair_0000" / "points.npz").is_file()
     assert not (out / "03001627" / "chair_0001").exists()
@@ -360,11 +518,16 @@ def test_build_data_bad_meshes_exit_partial(world, tmp_path, capsys):
 # ------------------------------------------------------------------------------------------- bad inputs that
 # already failed cleanly: in the corpus so that none regresses (their reasons are checked in the module tests)
 
+
 def _broken_images(folder: Path, good: Path) -> list[Path]:
     folder.mkdir()
     data = good.read_bytes()
-    files = {"text.jpg": b"not an image at all", "zero.png": b"", "truncated.png": data[: len(data) // 3],
-             "bomb.png": bomb_png()}
+    files = {
+        "text.jpg": b"not an image at all",
+        "zero.png": b"",
+        "truncated.png": data[: len(data) // 3],
+        "bomb.png": bomb_png(),
+    }
     for name, content in files.items():
         (folder / name).write_bytes(content)
     Image.new("RGB", (1, 1)).save(folder / "one.png")
@@ -425,16 +588,31 @@ def test_demo_busy_port_and_failed_starts_leave_nothing(world, tmp_path, capsys,
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        result = run_cli(["demo", "--run", world["run"], "--examples", world["images"], "--port", port,
-                          "--votes", tmp_path / "votes.csv", *FAST], capsys)
+        result = run_cli(
+            [
+                "demo",
+                "--run",
+                world["run"],
+                "--examples",
+                world["images"],
+                "--port",
+                port,
+                "--votes",
+                tmp_path / "votes.csv",
+                *FAST,
+            ],
+            capsys,
+        )
         line = assert_clean_failure(result, EXIT_OS, f"127.0.0.1:{port}")
         assert "address already in use" in line
-    for argv in (["--run", world["run"], "--examples", tmp_path / "nowhere"], ["--run", tmp_path / "nowhere"]):
+    for argv in (
+        ["--run", world["run"], "--examples", tmp_path / "nowhere"],
+        ["--run", tmp_path / "nowhere"],
+    ):
         result = run_cli(["demo", *argv, "--port", port, *FAST], capsys)
         assert_clean_failure(result, EXIT_USAGE, "nowhere")
     assert _demo_folders(tmp) == set()
     assert not (tmp_path / "votes.csv").exists()
-
 
 
 @pytest.mark.slow
@@ -452,10 +630,30 @@ def test_demo_removes_its_folder_on_sigterm(world, tmp_path):
         port = s.getsockname()[1]
     tmp = tmp_path / "tmp"
     tmp.mkdir()
-    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}", "TMPDIR": str(tmp)}
-    proc = subprocess.Popen([sys.executable, "-m", "aonet", "demo", "--run", str(world["run"]), "--port", str(port),
-                             "--votes", str(tmp_path / "votes.csv"), *FAST], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    env = {
+        **os.environ,
+        "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+        "TMPDIR": str(tmp),
+    }
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "aonet",
+            "demo",
+            "--run",
+            str(world["run"]),
+            "--port",
+            str(port),
+            "--votes",
+            str(tmp_path / "votes.csv"),
+            *FAST,
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         for _ in range(240):
             try:

@@ -44,7 +44,10 @@ def meshes(data, tmp_path) -> Path:
     root = tmp_path / "gen"
     for synset, model in shapes_of(data):
         mesh = trimesh.load(data / synset / model / "model.off", force="mesh", process=False)
-        write_off(trimesh.Trimesh(mesh.vertices * 0.95, mesh.faces, process=False), root / "meshes" / synset / f"{model}.off")
+        write_off(
+            trimesh.Trimesh(mesh.vertices * 0.95, mesh.faces, process=False),
+            root / "meshes" / synset / f"{model}.off",
+        )
     return root
 
 
@@ -125,7 +128,9 @@ def test_bad_prediction_is_named_and_scored_empty(data, meshes, tmp_path, capsys
     rows = rows_by_shape(out)
     assert len(rows) == len(shapes)
     assert rows[key]["unreadable"] and rows[key]["empty"] and rows[key]["problem"].startswith(f"{kind}:")
-    assert rows[key]["iou"] == 0.0 and rows[key]["chamfer_l1"] == pytest.approx(math.sqrt(3))  # ONet's empty values
+    assert rows[key]["iou"] == 0.0 and rows[key]["chamfer_l1"] == pytest.approx(
+        math.sqrt(3)
+    )  # ONet's empty values
     assert rows[key]["normal_consistency"] == -1.0 and rows[key]["fscore"] == 0.0
     assert all(r["iou"] > 0.2 and not r["unreadable"] for k, r in rows.items() if k != key)
     summary = summary_of(out)
@@ -180,14 +185,18 @@ def _wrong_shape(path: Path, key: str) -> None:
     ("pointcloud.npz", "normals", _without_key, "no normals"),
     ("points.npz", "points", _wrong_shape, "shape"),
 ])  # fmt: skip
-def test_bad_ground_truth_names_the_file_or_is_skipped(data, meshes, tmp_path, capsys, file, key, damage, says):
+def test_bad_ground_truth_names_the_file_or_is_skipped(
+    data, meshes, tmp_path, capsys, file, key, damage, says
+):
     shapes = shapes_of(data)
     bad = shapes[2]
     gt_copy = tmp_path / "data"
     shutil.copytree(data, gt_copy)
     damage(gt_copy / bad[0] / bad[1] / file, key)
     out = tmp_path / "eval"
-    line = assert_clean_failure(run_cli(eval_args(meshes, gt_copy, out), capsys), EXIT_USAGE, file, bad[1], says)
+    line = assert_clean_failure(
+        run_cli(eval_args(meshes, gt_copy, out), capsys), EXIT_USAGE, file, bad[1], says
+    )
     assert "--skip-bad-gt" in line
     scored_before = rows_by_shape(out)
     assert len(scored_before) == 2  # the shapes before the bad one are kept, for a rerun to resume
@@ -200,7 +209,9 @@ def test_bad_ground_truth_names_the_file_or_is_skipped(data, meshes, tmp_path, c
     assert summary["n_shapes"] == len(shapes) - 1 and key_name not in rows_by_shape(out)
     assert "skipped for bad ground truth: 1" in result.stdout
     rows = rows_by_shape(out)
-    assert all(rows[k]["seconds"] == r["seconds"] for k, r in scored_before.items())  # resumed, not scored again
+    assert all(
+        rows[k]["seconds"] == r["seconds"] for k, r in scored_before.items()
+    )  # resumed, not scored again
 
 
 # ----------------------------------------------------------------------------------------------- options
@@ -297,7 +308,9 @@ def test_interrupted_eval_resumes_to_the_uninterrupted_summary(data, meshes, tmp
     assert result.code == 130 and "rerun the same command" in result.stderr
     text = (part / "per_shape.csv").read_text()
     assert text.count("\n") == 1 + 3
-    (part / "per_shape.csv").write_text(text[: len(text) - 40])  # the kill tore the last row: 2 rows left whole
+    (part / "per_shape.csv").write_text(
+        text[: len(text) - 40]
+    )  # the kill tore the last row: 2 rows left whole
 
     calls.clear()
     monkeypatch.setattr(aonet.metrics, "eval_mesh", lambda *a, **k: (calls.append(1), real(*a, **k))[1])
@@ -344,8 +357,11 @@ def test_rerun_with_other_settings_is_refused(data, meshes, tmp_path, capsys):
     out = tmp_path / "eval"
     assert run_cli(eval_args(meshes, data, out), capsys).code == EXIT_OK
     before = tree_hash(out)
-    for option, value, name in (("--n-samples", "2000", "n_samples"), ("--fscore-threshold", "0.02", "fscore_threshold"),
-                                ("--seed", "1", "seed")):  # fmt: skip
+    for option, value, name in (
+        ("--n-samples", "2000", "n_samples"),
+        ("--fscore-threshold", "0.02", "fscore_threshold"),
+        ("--seed", "1", "seed"),
+    ):
         args = eval_args(meshes, data, out)
         args[args.index("--n-samples") + 1] = "2000" if option == "--n-samples" else N_SAMPLES
         if option != "--n-samples":
@@ -356,7 +372,10 @@ def test_rerun_with_other_settings_is_refused(data, meshes, tmp_path, capsys):
     other_split[other_split.index("--split") + 1] = "val"
     assert_clean_failure(run_cli(other_split, capsys), EXIT_USAGE, "split")
     assert tree_hash(out) == before  # nothing mixed, nothing lost
-    assert run_cli([*eval_args(meshes, data, out), "--overwrite", "--fscore-threshold", "0.02"], capsys).code == EXIT_OK
+    assert (
+        run_cli([*eval_args(meshes, data, out), "--overwrite", "--fscore-threshold", "0.02"], capsys).code
+        == EXIT_OK
+    )
     assert summary_of(out)["units"]["fscore"].startswith("F-score at d = 0.02")
 
 
@@ -378,6 +397,8 @@ def test_old_or_foreign_per_shape_csv_is_not_mixed(data, meshes, tmp_path, capsy
     out.mkdir()
     (out / "per_shape.csv").write_text("synset,model,iou\n03001627,x,0.5\n")
     before = tree_hash(out)
-    assert_clean_failure(run_cli(eval_args(meshes, data, out), capsys), EXIT_USAGE, "per_shape.csv", "--overwrite")
+    assert_clean_failure(
+        run_cli(eval_args(meshes, data, out), capsys), EXIT_USAGE, "per_shape.csv", "--overwrite"
+    )
     assert tree_hash(out) == before
     assert run_cli([*eval_args(meshes, data, out), "--overwrite"], capsys).code == EXIT_OK

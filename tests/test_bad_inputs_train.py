@@ -32,8 +32,11 @@ def data(synthetic_data) -> Path:
 @pytest.fixture(scope="module")
 def trained(data, tmp_path_factory) -> Path:
     """A finished 2-step tiny run (model.safetensors + config.json)."""
-    return train(tiny_cfg(data, max_steps=2, validate_every=2), tmp_path_factory.mktemp("trained") / "run",
-                 progress=False)
+    return train(
+        tiny_cfg(data, max_steps=2, validate_every=2),
+        tmp_path_factory.mktemp("trained") / "run",
+        progress=False,
+    )
 
 
 def _stopped_before_first_checkpoint(data: Path, run: Path) -> Path:
@@ -44,8 +47,12 @@ def _stopped_before_first_checkpoint(data: Path, run: Path) -> Path:
             raise RuntimeError("killed")
 
     with pytest.raises(RuntimeError, match="killed"):
-        train(tiny_cfg(data, max_steps=4, checkpoint_every=1000, validate_every=1000), run, progress=False,
-              on_step=die)
+        train(
+            tiny_cfg(data, max_steps=4, checkpoint_every=1000, validate_every=1000),
+            run,
+            progress=False,
+            on_step=die,
+        )
     assert (run / TRAIN_CONFIG_FILE).is_file() and not (run / LATEST).exists()
     return run
 
@@ -74,11 +81,15 @@ def test_resume_before_the_first_checkpoint_restarts_the_runs_own_config(data, t
     assert now == started
 
 
-@pytest.mark.parametrize("argv, named", [
-    (["--preset", "onet"], "model.c_dim"),
-    (["--set", "train.lr=0.5"], "train.lr"),
-    (["--preset", "tiny", "--set", "model.hidden_size=64"], "model.hidden_size"),
-], ids=["other-preset", "other-lr", "preset-plus-set"])
+@pytest.mark.parametrize(
+    "argv, named",
+    [
+        (["--preset", "onet"], "model.c_dim"),
+        (["--set", "train.lr=0.5"], "train.lr"),
+        (["--preset", "tiny", "--set", "model.hidden_size=64"], "model.hidden_size"),
+    ],
+    ids=["other-preset", "other-lr", "preset-plus-set"],
+)
 def test_resume_refuses_settings_that_differ_from_the_run(data, tmp_path, capsys, argv, named):
     run = _stopped_before_first_checkpoint(data, tmp_path / "kr")
     before = tree_hash(run)
@@ -91,9 +102,24 @@ def test_resume_refuses_settings_that_differ_from_the_run(data, tmp_path, capsys
 def test_resume_accepts_the_same_command_line_again(data, tmp_path, capsys):
     """Job scripts rerun the command that started the run, plus --resume: that is the run's config."""
     run = _stopped_before_first_checkpoint(data, tmp_path / "kr")
-    result = run_cli(["train", "--out", run, "--resume", "--preset", "tiny", "--data", data, "--no-progress",
-                      "--set", "train.checkpoint_every=1000", "train.validate_every=1000", "train.max_steps=4"],
-                     capsys)
+    result = run_cli(
+        [
+            "train",
+            "--out",
+            run,
+            "--resume",
+            "--preset",
+            "tiny",
+            "--data",
+            data,
+            "--no-progress",
+            "--set",
+            "train.checkpoint_every=1000",
+            "train.validate_every=1000",
+            "train.max_steps=4",
+        ],
+        capsys,
+    )
     assert result.code == 0, result.stderr
     assert load_checkpoint(run / LATEST).train_state["step"] == 4
 
@@ -109,8 +135,21 @@ def test_a_new_run_in_a_stopped_runs_folder_must_have_its_config(data, tmp_path,
     """Without --resume, a different config must not overwrite a stopped run's train_config.json."""
     run = _stopped_before_first_checkpoint(data, tmp_path / "kr")
     before = tree_hash(run)
-    result = run_cli(["train", "--out", run, "--preset", "tiny", "--data", data, "--set", "train.lr=0.01",
-                      "--no-progress"], capsys)
+    result = run_cli(
+        [
+            "train",
+            "--out",
+            run,
+            "--preset",
+            "tiny",
+            "--data",
+            data,
+            "--set",
+            "train.lr=0.01",
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert_clean_failure(result, 2, str(run), "train.lr", "--resume")
     assert tree_hash(run) == before
 
@@ -128,16 +167,46 @@ def _nan_run(trained: Path, out: Path) -> Path:
 
 def test_nan_weights_are_named_by_generate(trained, data, tmp_path, capsys):
     run = _nan_run(trained, tmp_path / "nan")
-    result = run_cli(["generate", "--run", run, "--data", data, "--out", tmp_path / "gen", "--limit", "1",
-                      "--resolution0", "8", "--upsampling-steps", "0", "--no-progress"], capsys)
+    result = run_cli(
+        [
+            "generate",
+            "--run",
+            run,
+            "--data",
+            data,
+            "--out",
+            tmp_path / "gen",
+            "--limit",
+            "1",
+            "--resolution0",
+            "8",
+            "--upsampling-steps",
+            "0",
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert_clean_failure(result, 2, "model.safetensors", "NaN", "decoder.fc_p.weight")
     assert not (tmp_path / "gen" / "meshes").exists()
 
 
 def test_nan_weights_are_named_by_reconstruct(trained, data, tmp_path, capsys):
     run = _nan_run(trained, tmp_path / "nan")
-    result = run_cli(["reconstruct", _image(data), "-o", tmp_path / "out", "--run", run, "--resolution0", "8",
-                      "--upsampling-steps", "0"], capsys)
+    result = run_cli(
+        [
+            "reconstruct",
+            _image(data),
+            "-o",
+            tmp_path / "out",
+            "--run",
+            run,
+            "--resolution0",
+            "8",
+            "--upsampling-steps",
+            "0",
+        ],
+        capsys,
+    )
     line = assert_clean_failure(result, 2, "model.safetensors", "NaN")
     assert "threshold" not in line
 
@@ -151,8 +220,21 @@ def test_nan_training_data_is_named_and_no_missing_checkpoint_is_pointed_to(data
     arrays = dict(np.load(npz))
     arrays["points"] = np.full_like(arrays["points"], np.nan)
     np.savez(npz, **arrays)
-    result = run_cli(["train", "--preset", "tiny", "--data", root, "--out", tmp_path / "run", "--max-steps", "3",
-                      "--no-progress"], capsys)
+    result = run_cli(
+        [
+            "train",
+            "--preset",
+            "tiny",
+            "--data",
+            root,
+            "--out",
+            tmp_path / "run",
+            "--max-steps",
+            "3",
+            "--no-progress",
+        ],
+        capsys,
+    )
     line = assert_clean_failure(result, 2, f"{synset}/{model_id}", "points", "not finite", "at step 1")
     assert "(step None)" not in line and "No checkpoint was saved" in line
     assert "learning rate is not the cause" in line
@@ -169,8 +251,25 @@ def test_an_edited_config_json_is_refused_naming_the_fields(trained, data, tmp_p
     cfg["model"]["attention_form"] = "paper" if cfg["model"]["attention_form"] != "paper" else "sagan"
     (run / "config.json").write_text(json.dumps(cfg))
     before = tree_hash(tmp_path)
-    result = run_cli(["generate", "--run", run, "--data", data, "--out", tmp_path / "gen", "--limit", "1",
-                      "--resolution0", "8", "--upsampling-steps", "0", "--no-progress"], capsys)
+    result = run_cli(
+        [
+            "generate",
+            "--run",
+            run,
+            "--data",
+            data,
+            "--out",
+            tmp_path / "gen",
+            "--limit",
+            "1",
+            "--resolution0",
+            "8",
+            "--upsampling-steps",
+            "0",
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert_clean_failure(result, 2, "config.json", "train.threshold", "model.attention_form", "embedded")
     assert tree_hash(tmp_path) == before
     # a config.json that only differs in formatting is the same config
@@ -181,7 +280,9 @@ def test_an_edited_config_json_is_refused_naming_the_fields(trained, data, tmp_p
 # ------------------------------------------------------------------------------------------------ 7: umask
 
 
-@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o027, 0o640), (0o077, 0o600)], ids=["022", "027", "077"])
+@pytest.mark.parametrize(
+    "umask, mode", [(0o022, 0o644), (0o027, 0o640), (0o077, 0o600)], ids=["022", "027", "077"]
+)
 def test_output_files_follow_the_umask(trained, tmp_path, umask, mode):
     from aonet.fileio import atomic_write_bytes
 
@@ -191,7 +292,11 @@ def test_output_files_follow_the_umask(trained, tmp_path, umask, mode):
         save_model(load_model(trained), tmp_path / "run")
     finally:
         os.umask(old)
-    for path in (tmp_path / "a.bin", tmp_path / "run" / "model.safetensors", tmp_path / "run" / "config.json"):
+    for path in (
+        tmp_path / "a.bin",
+        tmp_path / "run" / "model.safetensors",
+        tmp_path / "run" / "config.json",
+    ):
         assert os.stat(path).st_mode & 0o777 == mode, path
     assert sorted(os.listdir(tmp_path / "run")) == ["config.json", "model.safetensors"]  # no temporary left
 
@@ -217,8 +322,9 @@ def test_a_truncated_onet_checkpoint_is_called_truncated(trained, tmp_path, caps
 
 
 def test_category_with_a_single_run_is_refused(trained, data, tmp_path, capsys):
-    result = run_cli(["reconstruct", _image(data), "-o", tmp_path / "out", "--run", trained, "--category", "chair"],
-                     capsys)
+    result = run_cli(
+        ["reconstruct", _image(data), "-o", tmp_path / "out", "--run", trained, "--category", "chair"], capsys
+    )
     assert_clean_failure(result, 2, "--category", "--ensemble")
     assert not (tmp_path / "out").exists()
 
@@ -226,7 +332,9 @@ def test_category_with_a_single_run_is_refused(trained, data, tmp_path, capsys):
 # ------------------------------------------------------------------------------------------------ 7: generate
 
 
-def test_a_resumed_generate_keeps_the_timing_rows_of_the_interrupted_one(trained, data, tmp_path, monkeypatch):
+def test_a_resumed_generate_keeps_the_timing_rows_of_the_interrupted_one(
+    trained, data, tmp_path, monkeypatch
+):
     import csv
 
     from aonet.extract import ExtractOptions
@@ -265,8 +373,25 @@ def test_a_folder_named_like_a_mesh_is_named_as_ignored(tmp_path, capsys):
     trimesh.creation.box(extents=(0.5, 0.8, 0.3)).export(chair / "box.obj")
     (chair / "x.obj").mkdir()
     (chair / ".hidden").mkdir()
-    result = run_cli(["build-data", "--meshes", tmp_path / "meshes", "--out", tmp_path / "ds", "--views", "1",
-                      "--img-size", "32", "--points", "500", "--surface-points", "500", "--no-progress"], capsys)
+    result = run_cli(
+        [
+            "build-data",
+            "--meshes",
+            tmp_path / "meshes",
+            "--out",
+            tmp_path / "ds",
+            "--views",
+            "1",
+            "--img-size",
+            "32",
+            "--points",
+            "500",
+            "--surface-points",
+            "500",
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert result.code == 0, result.stderr
     ignored = [line for line in result.stdout.splitlines() if "IGNORED" in line]
     assert len(ignored) == 1 and str(chair / "x.obj") in ignored[0] and "named like a mesh file" in ignored[0]

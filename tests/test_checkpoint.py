@@ -49,8 +49,13 @@ def test_training_checkpoint_round_trip(tmp_path):
         model(torch.rand(2, 64, 3) - 0.5, torch.rand(2, 3, 64, 64)).square().mean().backward()
         opt.step()
     torch.manual_seed(123)
-    path = save_checkpoint(tmp_path / "ck" / "latest.safetensors", model=model, config=cfg, optimizer=opt,
-                           train_state={"step": 2, "best": 0.5})
+    path = save_checkpoint(
+        tmp_path / "ck" / "latest.safetensors",
+        model=model,
+        config=cfg,
+        optimizer=opt,
+        train_state={"step": 2, "best": 0.5},
+    )
     after_save = torch.rand(5)
     ck = load_checkpoint(path)
     assert ck.train_state == {"step": 2, "best": 0.5}
@@ -112,8 +117,9 @@ def test_pickle_that_would_run_code_is_refused(tmp_path):
 def test_invalid_checkpoint_one_line_error(tmp_path, content):
     path = tmp_path / "model.safetensors"
     path.write_bytes(content)
-    result = subprocess.run([sys.executable, "-m", "aonet", "info", "--run", str(tmp_path)],
-                            capture_output=True, text=True)
+    result = subprocess.run(
+        [sys.executable, "-m", "aonet", "info", "--run", str(tmp_path)], capture_output=True, text=True
+    )
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and str(path) in lines[0] and "not a valid" in lines[0], result.stderr

@@ -10,8 +10,16 @@ import pytest
 from aonet.cli import build_parser
 from aonet.cli.args import comma_list, float_range, int_list, int_range, name_list
 
-EXTRACT_FLAGS = ("--resolution0", "--upsampling-steps", "--dense", "--threshold", "--simplify", "--bf16", "--chunk",
-                 "--compile")
+EXTRACT_FLAGS = (
+    "--resolution0",
+    "--upsampling-steps",
+    "--dense",
+    "--threshold",
+    "--simplify",
+    "--bf16",
+    "--chunk",
+    "--compile",
+)
 """Every command that makes meshes; --refine-steps too where the code can be refined (generate, experiment)."""
 MESH_COMMANDS = {  # command -> its required arguments, and its default for --bf16
     "generate": (["--run", "r", "--data", "d", "--out", "o"], False),
@@ -31,8 +39,14 @@ def test_comma_lists_are_read_one_way():
     assert name_list(" chair,,lamp ,") == ["chair", "lamp"]
     assert comma_list(float_range(0.0), count=3, what="fractions")("0.7, 0.1,0.2") == [0.7, 0.1, 0.2]
     assert int_list(4, lo=1)("2,2,2,2") == [2, 2, 2, 2]
-    for parse, text in ((name_list, ","), (name_list, ""), (int_list(4, lo=1), "1,1"), (int_list(4, lo=1), "1,0,1,1"),
-                        (comma_list(int_range(0), count=2), "1,x"), (comma_list(float_range(0.0), count=3), "1,,1")):
+    for parse, text in (
+        (name_list, ","),
+        (name_list, ""),
+        (int_list(4, lo=1), "1,1"),
+        (int_list(4, lo=1), "1,0,1,1"),
+        (comma_list(int_range(0), count=2), "1,x"),
+        (comma_list(float_range(0.0), count=3), "1,,1"),
+    ):
         with pytest.raises(argparse.ArgumentTypeError, match="expected"):
             parse(text)
 
@@ -48,11 +62,18 @@ def test_every_mesh_command_has_the_same_extraction_flags_and_bf16_meaning(comma
     assert parser.parse_args([command, *required]).bf16 is bf16_default
     assert parser.parse_args([command, *required, "--bf16"]).bf16 is True
     assert parser.parse_args([command, *required, "--no-bf16"]).bf16 is False
-    args = parser.parse_args([command, *required, "--resolution0", "16", "--upsampling-steps", "1", "--chunk", "99"])
+    args = parser.parse_args(
+        [command, *required, "--resolution0", "16", "--upsampling-steps", "1", "--chunk", "99"]
+    )
     from aonet.cli.args import extract_options
 
     options = extract_options(args)
-    assert (options.resolution0, options.upsampling_steps, options.chunk, options.bf16) == (16, 1, 99, bf16_default)
+    assert (options.resolution0, options.upsampling_steps, options.chunk, options.bf16) == (
+        16,
+        1,
+        99,
+        bf16_default,
+    )
 
 
 def test_device_is_one_option_with_one_help():
@@ -66,13 +87,36 @@ def test_device_is_one_option_with_one_help():
 
 def test_parsed_lists_reach_the_commands_as_lists():
     parser = build_parser()
-    args = parser.parse_args(["experiment", "--data", "d", "--out", "o", "--variants", "none,attn12",
-                              "--extra-variants", "adain", "--categories", "chair,lamp"])
-    assert (args.variants, args.extra_variants, args.categories) == (["none", "attn12"], ["adain"], ["chair", "lamp"])
-    assert parser.parse_args(["experiment", "--data", "d", "--out", "o"]).variants == ["none", "attn12", "attn34"]
+    args = parser.parse_args(
+        [
+            "experiment",
+            "--data",
+            "d",
+            "--out",
+            "o",
+            "--variants",
+            "none,attn12",
+            "--extra-variants",
+            "adain",
+            "--categories",
+            "chair,lamp",
+        ]
+    )
+    assert (args.variants, args.extra_variants, args.categories) == (
+        ["none", "attn12"],
+        ["adain"],
+        ["chair", "lamp"],
+    )
+    assert parser.parse_args(["experiment", "--data", "d", "--out", "o"]).variants == [
+        "none",
+        "attn12",
+        "attn34",
+    ]
     args = parser.parse_args(["build-data", "--synthetic", "--out", "o", "--split", "0.8,0.1,0.1"])
     assert args.split == [0.8, 0.1, 0.1]
-    args = parser.parse_args(["train-router", "--data", "d", "--out", "o", "--blocks", "2,2,2,2", "--categories", "a"])
+    args = parser.parse_args(
+        ["train-router", "--data", "d", "--out", "o", "--blocks", "2,2,2,2", "--categories", "a"]
+    )
     assert (args.blocks, args.categories) == ([2, 2, 2, 2], ["a"])
 
 
@@ -82,7 +126,13 @@ def test_foreground_ratio_zero_keeps_the_framing_and_unset_is_the_library_defaul
     from aonet.reconstruct import ImageOptions
 
     base = ["reconstruct", "img.png", "-o", "o", "--run", "r"]
-    ratio = {text: _options(build_parser().parse_args(base + extra))["image"].foreground_ratio
-             for text, extra in (("unset", []), ("0", ["--foreground-ratio", "0"]), ("0.6", ["--foreground-ratio", "0.6"]))}
+    ratio = {
+        text: _options(build_parser().parse_args(base + extra))["image"].foreground_ratio
+        for text, extra in (
+            ("unset", []),
+            ("0", ["--foreground-ratio", "0"]),
+            ("0.6", ["--foreground-ratio", "0.6"]),
+        )
+    }
     assert ratio == {"unset": DEFAULT_FOREGROUND_RATIO, "0": None, "0.6": 0.6}
     assert ImageOptions(foreground_ratio=0).foreground_ratio is None  # the rule lives in the library

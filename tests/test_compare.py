@@ -39,7 +39,9 @@ def shapes(n_per, n_strata, seed):
     """Per-shape scores with a large shape effect shared by both variants (sd 0.15, as the quality benchmark's)."""
     rng = np.random.default_rng(seed)
     strata = np.repeat(np.arange(n_strata), n_per)
-    difficulty = np.clip(0.5 + 0.1 * rng.normal(size=n_strata)[strata] + 0.15 * rng.normal(size=len(strata)), 0, 1)
+    difficulty = np.clip(
+        0.5 + 0.1 * rng.normal(size=n_strata)[strata] + 0.15 * rng.normal(size=len(strata)), 0, 1
+    )
     return difficulty, strata, rng
 
 
@@ -60,8 +62,12 @@ def test_a_known_shift_is_found_where_marginal_intervals_overlap():
     result = paired_difference(a, b, strata, n_resamples=4000)
     assert result.ci[0] < 0.02 < result.ci[1] and result.ci[0] > 0
     assert result.p_value < 0.001 and result.correlation > 0.9
+
     def marginal(v):  # unpaired 95% interval of one variant's mean (normal approximation)
-        return v.mean() - 1.96 * v.std(ddof=1) / np.sqrt(len(v)), v.mean() + 1.96 * v.std(ddof=1) / np.sqrt(len(v))
+        return v.mean() - 1.96 * v.std(ddof=1) / np.sqrt(len(v)), v.mean() + 1.96 * v.std(ddof=1) / np.sqrt(
+            len(v)
+        )
+
     assert marginal(a)[0] < marginal(b)[1]  # the marginal intervals overlap: they could not tell
 
 
@@ -70,7 +76,9 @@ def test_independent_noise_gives_an_interval_around_zero():
     a, b = x + 0.05 * rng.normal(size=len(x)), x + 0.05 * rng.normal(size=len(x))
     result = paired_difference(a, b, strata, n_resamples=4000)
     assert result.ci[0] < 0 < result.ci[1] and result.p_value > 0.05
-    assert result.ci[1] - result.ci[0] < 0.03  # sd of d = 0.05 * sqrt(2) ~ 0.07: half-width 1.96 * 0.07 / sqrt(260)
+    assert (
+        result.ci[1] - result.ci[0] < 0.03
+    )  # sd of d = 0.05 * sqrt(2) ~ 0.07: half-width 1.96 * 0.07 / sqrt(260)
 
 
 def test_interval_width_follows_normal_theory():

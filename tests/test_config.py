@@ -12,7 +12,11 @@ def test_presets_hold_the_published_settings():
     onet = get_config("onet")
     assert (onet.train.lr, onet.train.weight_decay, onet.train.batch_size) == (1e-4, 0.0, 64)
     assert (onet.data.n_points, onet.data.img_size, onet.train.threshold, onet.train.select_metric) == (
-        2048, 224, 0.2, "iou")
+        2048,
+        224,
+        0.2,
+        "iou",
+    )
     paper = get_config("paper")
     assert (paper.train.lr, paper.train.weight_decay, paper.train.max_steps) == (1e-3, 1e-5, 200_000)
     assert (paper.train.validate_every, paper.train.select_metric) == (2000, "loss")
@@ -30,14 +34,28 @@ def test_composition_applies_left_to_right():
 
 
 def test_overrides_are_typed():
-    cfg = apply_overrides(get_config("tiny"), ["train.lr=3e-4", "model.attention_layers=1,2",
-                                               "train.compile=true", "data.categories=chair,lamp",
-                                               "model.pretrained=none", "train.amp=bf16"])
+    cfg = apply_overrides(
+        get_config("tiny"),
+        [
+            "train.lr=3e-4",
+            "model.attention_layers=1,2",
+            "train.compile=true",
+            "data.categories=chair,lamp",
+            "model.pretrained=none",
+            "train.amp=bf16",
+        ],
+    )
     assert cfg.train.lr == 3e-4 and cfg.model.attention_layers == (1, 2) and cfg.train.compile is True
-    assert cfg.data.categories == ("chair", "lamp") and cfg.model.pretrained is None and cfg.train.amp == "bf16"
-    for bad, match in [("train.lr", "expected section.field=value"), ("train.nope=1", "no field 'nope'"),
-                       ("train.batch_size=abc", "cannot read 'abc' as int"), ("train.amp=fp8", "not one of"),
-                       ("wat.x=1", "unknown section")]:
+    assert (
+        cfg.data.categories == ("chair", "lamp") and cfg.model.pretrained is None and cfg.train.amp == "bf16"
+    )
+    for bad, match in [
+        ("train.lr", "expected section.field=value"),
+        ("train.nope=1", "no field 'nope'"),
+        ("train.batch_size=abc", "cannot read 'abc' as int"),
+        ("train.amp=fp8", "not one of"),
+        ("wat.x=1", "unknown section"),
+    ]:
         with pytest.raises(AonetError, match=match):
             apply_overrides(get_config(), [bad])
 
@@ -64,7 +82,9 @@ def test_every_numeric_field_has_a_range():
             args = typing.get_args(hint) if typing.get_origin(hint) is tuple else (hint,)
             if any(a in (int, float) for a in args):
                 numeric.add(f"{section}.{name}")
-        assert {f.name for f in dataclasses.fields(cls)} >= {k.split(".")[1] for k in RANGES if k.startswith(section)}
+        assert {f.name for f in dataclasses.fields(cls)} >= {
+            k.split(".")[1] for k in RANGES if k.startswith(section)
+        }
     assert numeric == set(RANGES)
     for name in PRESETS:  # every preset satisfies them
         get_config(name)
@@ -76,15 +96,20 @@ def test_ranges_are_checked_on_build_override_and_json():
     from aonet.config import validate_config
     from aonet.models import build_model
 
-    for override, match in [("model.c_dim=0", r"model.c_dim = 0: must be >= 1"),
-                            ("model.attention_reduction=0", r"model.attention_reduction = 0: must be in \[1, 8\]"),
-                            ("train.lr=-1", r"train.lr = -1.0: must be > 0"),
-                            ("train.threshold=1.0", r"train.threshold = 1.0: must be in \(0, 1\)"),
-                            ("model.encoder_blocks=2,2,0,2", r"model.encoder_blocks = 2,2,0,2: must be >= 1")]:
+    for override, match in [
+        ("model.c_dim=0", r"model.c_dim = 0: must be >= 1"),
+        ("model.attention_reduction=0", r"model.attention_reduction = 0: must be in \[1, 8\]"),
+        ("train.lr=-1", r"train.lr = -1.0: must be > 0"),
+        ("train.threshold=1.0", r"train.threshold = 1.0: must be in \(0, 1\)"),
+        ("model.encoder_blocks=2,2,0,2", r"model.encoder_blocks = 2,2,0,2: must be >= 1"),
+    ]:
         with pytest.raises(AonetError, match=match):
             apply_overrides(get_config("tiny+attn12"), [override])
     # C/k query channels after the first attended layer: encoder_width 8 -> layer 3 has 32 channels
-    assert apply_overrides(get_config("tiny+attn34"), ["model.attention_reduction=32"]).model.attention_reduction == 32
+    assert (
+        apply_overrides(get_config("tiny+attn34"), ["model.attention_reduction=32"]).model.attention_reduction
+        == 32
+    )
     with pytest.raises(AonetError, match=r"attention_reduction = 33: must be in \[1, 32\]"):
         apply_overrides(get_config("tiny+attn34"), ["model.attention_reduction=33"])
     with pytest.raises(AonetError, match=r"config.model.n_blocks = 0"):
@@ -105,14 +130,18 @@ def test_fields_set_in_python_are_checked_like_overrides():
     fields, and choice fields set directly in Python (which skip apply_overrides' typing)."""
     from aonet.config import validate_config
 
-    with pytest.raises(AonetError, match=r"train.lr_decay_steps = 0: must be >= 1 \(steps; lr_schedule cosine"):
+    with pytest.raises(
+        AonetError, match=r"train.lr_decay_steps = 0: must be >= 1 \(steps; lr_schedule cosine"
+    ):
         apply_overrides(get_config("tiny"), ["train.lr_schedule=step"])
     cfg = apply_overrides(get_config("tiny"), ["train.lr_schedule=cosine", "train.lr_decay_steps=100"])
     assert (cfg.train.lr_schedule, cfg.train.lr_decay_steps) == ("cosine", 100)
-    for field, value, match in [("select_metric", "dice", r"train.select_metric = 'dice': must be one of 'iou', 'loss'"),
-                                ("val_points", 10.0, r"train.val_points = 10.0: must be an integer >= 1"),
-                                ("grad_clip", -1.0, r"train.grad_clip = -1.0: must be >= 0"),
-                                ("lr_decay", 1.5, r"train.lr_decay = 1.5: must be in \[0, 1\]")]:
+    for field, value, match in [
+        ("select_metric", "dice", r"train.select_metric = 'dice': must be one of 'iou', 'loss'"),
+        ("val_points", 10.0, r"train.val_points = 10.0: must be an integer >= 1"),
+        ("grad_clip", -1.0, r"train.grad_clip = -1.0: must be >= 0"),
+        ("lr_decay", 1.5, r"train.lr_decay = 1.5: must be in \[0, 1\]"),
+    ]:
         cfg = get_config("tiny")
         setattr(cfg.train, field, value)
         with pytest.raises(AonetError, match=match):

@@ -27,7 +27,13 @@ N_POINTS = 4000
 @pytest.fixture(scope="module")
 def root(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("shapenet") / "data"
-    summary = build_synthetic(out, ["chair", "03636649"], 3, settings=BuildSettings(seed=1, n_views=3, n_points=N_POINTS, n_surface=3000), progress=False)
+    summary = build_synthetic(
+        out,
+        ["chair", "03636649"],
+        3,
+        settings=BuildSettings(seed=1, n_views=3, n_points=N_POINTS, n_surface=3000),
+        progress=False,
+    )
     assert summary.built == 6 and not summary.failed
     return out
 

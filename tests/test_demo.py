@@ -69,8 +69,15 @@ def server(runs, tmp_path_factory):
         Image.fromarray(photo(colour)).save(examples[-1])
     a = Reconstructor.from_run(runs["plain"], device="cpu", extract=FAST)
     b = Reconstructor.from_run(runs["attn"], device="cpu", extract=FAST)
-    demo = build_demo(a, compare=b, labels=("no attention", "attention 1-2"), examples=examples,
-                      votes_path=root / "votes.csv", max_upload_mb=0.05, work_dir=root / "work")
+    demo = build_demo(
+        a,
+        compare=b,
+        labels=("no attention", "attention 1-2"),
+        examples=examples,
+        votes_path=root / "votes.csv",
+        max_upload_mb=0.05,
+        work_dir=root / "work",
+    )
     url = launch(demo, host="127.0.0.1", port=free_port(), block=False, max_upload_mb=5)
     try:
         yield Client(url, verbose=False), root
@@ -84,7 +91,8 @@ def test_reconstruct_endpoint_returns_meshes(server, tmp_path):
     client, _ = server
     Image.fromarray(photo()).save(tmp_path / "chair.png")
     view, download, view_b, download_b, framed, overlay, details = client.predict(
-        handle_file(str(tmp_path / "chair.png")), "auto", api_name="/reconstruct")
+        handle_file(str(tmp_path / "chair.png")), "auto", api_name="/reconstruct"
+    )
     for path in (view, download, view_b, download_b):
         assert len(trimesh.load(path, force="mesh").faces) > 0
     assert view.endswith(".glb") and download.endswith(".obj")
@@ -118,7 +126,9 @@ def test_user_study_one_vote_per_pair(server):
     # gr.State lives on the server, per session: a Client keeps one session across calls
     image, left, right, status = client.predict(api_name="/next_pair")
     assert "Pair 1 of 2" in status and Image.open(image).size == (100, 120)
-    assert len(trimesh.load(left, force="mesh").faces) > 0 and len(trimesh.load(right, force="mesh").faces) > 0
+    assert (
+        len(trimesh.load(left, force="mesh").faces) > 0 and len(trimesh.load(right, force="mesh").faces) > 0
+    )
     *_, status, tally = client.predict(api_name="/vote_left")
     assert "Pair 2 of 2" in status and "1 vote(s)" in tally
     *_, status, tally = client.predict(api_name="/vote_right")
@@ -146,8 +156,12 @@ def test_compile_warms_up_before_serving(runs, tmp_path, monkeypatch):
     Image.fromarray(photo()).save(tmp_path / "example.png")
     rec = Reconstructor.from_run(runs["plain"], device="cpu", extract={**FAST, "compile": True})
     seen = []
-    monkeypatch.setattr(rec, "run", lambda image, **kw: seen.append(Path(image).name) or Reconstructor.run(rec, image, **kw))
-    build_demo(rec, examples=[tmp_path / "example.png"], votes_path=tmp_path / "v.csv", work_dir=tmp_path / "w")
+    monkeypatch.setattr(
+        rec, "run", lambda image, **kw: seen.append(Path(image).name) or Reconstructor.run(rec, image, **kw)
+    )
+    build_demo(
+        rec, examples=[tmp_path / "example.png"], votes_path=tmp_path / "v.csv", work_dir=tmp_path / "w"
+    )
     assert seen == ["example.png"]
 
 
@@ -186,12 +200,22 @@ def test_user_study_state_machine_without_a_server(tmp_path):
         study.vote_left({})
     image, left, right, status, s1 = study.next_pair(None)
     assert "Pair 1 of 2" in status and image == s1["current"] in ("a.png", "b.png")
-    assert {s1["left"], s1["right"]} == {"A", "B"} and (left, right) == (f"{s1['left']}:{image}", f"{s1['right']}:{image}")
-    assert study.next_pair({"session": s1["session"]})[:4] == (image, left, right, status)  # same session: same draw
+    assert {s1["left"], s1["right"]} == {"A", "B"} and (left, right) == (
+        f"{s1['left']}:{image}",
+        f"{s1['right']}:{image}",
+    )
+    assert study.next_pair({"session": s1["session"]})[:4] == (
+        image,
+        left,
+        right,
+        status,
+    )  # same session: same draw
     with pytest.raises(AonetError, match="vote must be"):
         study.vote("up", s1)
     *shown, status, s2, tally = study.vote_left(s1)
-    assert "Pair 2 of 2" in status and "1 vote(s)" in tally and s2["voted"] == [image] and s2["current"] != image
+    assert (
+        "Pair 2 of 2" in status and "1 vote(s)" in tally and s2["voted"] == [image] and s2["current"] != image
+    )
     assert s1["current"] == image and "voted" not in s1  # the caller's state is not changed
     with pytest.raises(AonetError, match="already voted"):
         study.vote_right(dict(s2, current=image))
@@ -201,14 +225,18 @@ def test_user_study_state_machine_without_a_server(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "votes.csv")))
     assert [(r["pair"], r["choice"]) for r in rows] == [(image, s1["left"]), (s2["current"], s2["right"])]
     assert len({r["session"] for r in rows}) == 1
-    assert sorted(made) == sorted({(label, p) for label in "AB" for p in ("a.png", "b.png")})  # made once each
+    assert sorted(made) == sorted(
+        {(label, p) for label in "AB" for p in ("a.png", "b.png")}
+    )  # made once each
     lefts = [study.next_pair({"session": f"s{i}"})[4]["left"] for i in range(400)]
     assert 150 < lefts.count("A") < 250  # shuffled: binomial(400, 1/2) is in (150, 250) but for p ~ 1e-6
     assert len(made) == 4  # every later session reused the cached meshes
     one = UserStudy(["a.png"], demo_labels(("only", None), None), votes, mesh)
     assert one.labels == ("only", None) and "needs two models" in one.next_pair({})[3]
     assert demo_labels(("x", "x"), object()) == ("A: x", "B: x") and demo_labels((None, None), object()) == (
-        "model A", "model B")
+        "model A",
+        "model B",
+    )
 
 
 def test_reconstruct_handler_without_a_server(runs, tmp_path):
@@ -229,7 +257,9 @@ def test_reconstruct_handler_without_a_server(runs, tmp_path):
         handlers.reconstruct(str(tmp_path / "missing.png"))
     assert not list((tmp_path / "work").iterdir())
     Image.fromarray(photo()).save(tmp_path / "chair.png")
-    view, download, view_b, download_b, framed, overlay, details = handlers.reconstruct(str(tmp_path / "chair.png"))
+    view, download, view_b, download_b, framed, overlay, details = handlers.reconstruct(
+        str(tmp_path / "chair.png")
+    )
     assert view.endswith(".glb") and download.endswith(".obj") and view_b.endswith(".glb")
     assert np.asarray(Image.open(overlay)).shape[:2] == (64, 128) and "plain" in details and "attn" in details
     assert handlers.show_upload(str(tmp_path / "chair.png")).shape == (120, 100, 4)
@@ -282,13 +312,22 @@ def test_browser_screenshot(runs, tmp_path):
     Image.fromarray(photo()).save(tmp_path / "photo.png")
     a = Reconstructor.from_run(os.environ.get("AONET_DEMO_RUN", runs["plain"]), device="cpu")
     b = Reconstructor.from_run(os.environ.get("AONET_DEMO_COMPARE", runs["attn"]), device="cpu")
-    demo = build_demo(a, compare=b, labels=("no attention", "attention 1-2"), votes_path=tmp_path / "votes.csv",
-                      work_dir=tmp_path / "work")
+    demo = build_demo(
+        a,
+        compare=b,
+        labels=("no attention", "attention 1-2"),
+        votes_path=tmp_path / "votes.csv",
+        work_dir=tmp_path / "work",
+    )
     url = launch(demo, host="127.0.0.1", port=free_port(), block=False)
     shot = os.environ.get("AONET_SCREENSHOT", str(tmp_path / "demo.png"))
     try:
-        proc = subprocess.run(["node", str(script), url, os.environ.get("AONET_DEMO_IMAGE", str(tmp_path / "photo.png")),
-                               shot], capture_output=True, text=True, timeout=300)
+        proc = subprocess.run(
+            ["node", str(script), url, os.environ.get("AONET_DEMO_IMAGE", str(tmp_path / "photo.png")), shot],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
     finally:
         demo.close()
     if "Cannot find module" in proc.stderr:
@@ -315,11 +354,18 @@ def _rss_bytes() -> int | None:
     return None
 
 
-@pytest.mark.parametrize("waves, keep, keep_seconds", [
-    pytest.param((4, 8, 16, 16, 16), 6, 5.0, marks=pytest.mark.slow, id="60-requests"),  # 25-45 s on 2 cores
-    pytest.param((4, 4, 4, 4, 4), 2, 1.0, id="20-requests"),
-])
-def test_waves_of_requests_keep_disk_and_memory_bounded(runs, tmp_path, monkeypatch, waves, keep, keep_seconds):
+@pytest.mark.parametrize(
+    "waves, keep, keep_seconds",
+    [
+        pytest.param(
+            (4, 8, 16, 16, 16), 6, 5.0, marks=pytest.mark.slow, id="60-requests"
+        ),  # 25-45 s on 2 cores
+        pytest.param((4, 4, 4, 4, 4), 2, 1.0, id="20-requests"),
+    ],
+)
+def test_waves_of_requests_keep_disk_and_memory_bounded(
+    runs, tmp_path, monkeypatch, waves, keep, keep_seconds
+):
     """Requests in concurrent waves (a quarter of them bad uploads) against concurrency 4: each response's files
     leave the work folder at once; Gradio's cache holds the newest `keep` results plus those younger than
     `keep_seconds` (and the uploads), however many came before; memory does not grow with the requests; at
@@ -331,15 +377,23 @@ def test_waves_of_requests_keep_disk_and_memory_bounded(runs, tmp_path, monkeypa
     from aonet.demo import close_demo
 
     cache = tmp_path / "gradio-cache"
-    monkeypatch.setenv("GRADIO_TEMP_DIR", str(cache))  # Gradio's cache for this app only, so it can be measured
+    monkeypatch.setenv(
+        "GRADIO_TEMP_DIR", str(cache)
+    )  # Gradio's cache for this app only, so it can be measured
     good = []
     for i, colour in enumerate(((200, 30, 30), (30, 30, 200), (30, 160, 30))):
         good.append(tmp_path / f"photo{i}.png")
         Image.fromarray(photo(colour)).save(good[-1])
     (tmp_path / "bad.png").write_bytes(b"definitely not a png")
     rec = Reconstructor.from_run(runs["plain"], device="cpu", extract=FAST)
-    demo = build_demo(rec, examples=good[:1], votes_path=tmp_path / "votes.csv", concurrency=4, keep_results=keep,
-                      keep_seconds=keep_seconds)
+    demo = build_demo(
+        rec,
+        examples=good[:1],
+        votes_path=tmp_path / "votes.csv",
+        concurrency=4,
+        keep_results=keep,
+        keep_seconds=keep_seconds,
+    )
     work = demo.aonet_work_dir
     assert work.name.startswith("aonet-demo-")  # a folder of its own, deleted at shutdown
     url = launch(demo, host="127.0.0.1", port=free_port(), block=False)
@@ -361,10 +415,15 @@ def test_waves_of_requests_keep_disk_and_memory_bounded(runs, tmp_path, monkeypa
             with ThreadPoolExecutor(wave) as pool:
                 done += list(pool.map(request, range(start, start + wave)))
             start += wave
-            assert not [p for p in work.rglob("*") if p.is_file()], "a response's files stayed in the work folder"
+            assert not [p for p in work.rglob("*") if p.is_file()], (
+                "a response's files stayed in the work folder"
+            )
             size, files = _bytes_and_files(cache, work)
-            results = [p for p in files if p.suffix in (".glb", ".obj") or p.name.split("-")[-1] in
-                       ("framed.png", "attention.png")]
+            results = [
+                p
+                for p in files
+                if p.suffix in (".glb", ".obj") or p.name.split("-")[-1] in ("framed.png", "attention.png")
+            ]
             disk.append(size)
             counts.append(len(results))
             rss.append(_rss_bytes())
@@ -374,7 +433,9 @@ def test_waves_of_requests_keep_disk_and_memory_bounded(runs, tmp_path, monkeypa
     assert len(done) == sum(waves) and sum(done) == 3 * sum(waves) // 4
     assert counts[0] == 3 * 3, counts  # glb + obj + framed image per result
     most_per_wave = 3 * max(waves) // 4
-    assert all(n <= 3 * (keep + most_per_wave) for n in counts), counts  # not all results so far: 3 * sum(done)
+    assert all(n <= 3 * (keep + most_per_wave) for n in counts), (
+        counts
+    )  # not all results so far: 3 * sum(done)
     if len(waves) == 5 and waves[-1] == waves[-3]:
         assert disk[-1] <= 1.25 * disk[-3], disk  # two more waves of results add nothing
     if rss[1] is not None:

@@ -67,7 +67,9 @@ def test_generate_and_eval_untrained_end_to_end(tiny_data, untrained_run, tmp_pa
     assert main(["generate", "--run", str(untrained_run), "--data", str(tiny_data), "--split", "test",
                  "--out", str(gen), "--device", "cpu", "--no-progress"]) == 0  # fmt: skip
     meshes = sorted((gen / "meshes").glob("*/*.off"))
-    test_models = [line for s in ("03001627", "03636649") for line in (tiny_data / s / "test.lst").read_text().split()]
+    test_models = [
+        line for s in ("03001627", "03636649") for line in (tiny_data / s / "test.lst").read_text().split()
+    ]
     assert len(meshes) == len(test_models) > 0
     assert len(list((gen / "input").glob("*/*.png"))) == len(test_models)
     timing = list(csv.DictReader((gen / "generation.csv").open()))
@@ -82,7 +84,9 @@ def test_generate_and_eval_untrained_end_to_end(tiny_data, untrained_run, tmp_pa
     assert set(summary["categories"]) == {"03001627", "03636649"}
     assert summary["n_shapes"] == len(test_models) and summary["n_missing"] == 0
     for row in rows:
-        assert 0.0 <= row["iou"] <= 1.0 and row["chamfer_l1_x10"] == pytest.approx(10 * row["chamfer_l1"], rel=1e-4)
+        assert 0.0 <= row["iou"] <= 1.0 and row["chamfer_l1_x10"] == pytest.approx(
+            10 * row["chamfer_l1"], rel=1e-4
+        )
     assert "| **mean** |" in (out / "table.md").read_text()
 
 
@@ -114,7 +118,9 @@ def test_eval_accepts_onet_layout_and_counts_missing_meshes(tiny_data, tmp_path)
     from aonet.mise import extract_mesh
 
     split = "train"  # more shapes than the 1-per-category test split
-    shapes = [(s, m) for s in ("03001627", "03636649") for m in (tiny_data / s / f"{split}.lst").read_text().split()]
+    shapes = [
+        (s, m) for s in ("03001627", "03636649") for m in (tiny_data / s / f"{split}.lst").read_text().split()
+    ]
     onet = tmp_path / "onet_generation"
     for synset, model in shapes[1:]:
         gt = load_sample_dir(tiny_data / synset / model)
@@ -128,7 +134,9 @@ def test_eval_accepts_onet_layout_and_counts_missing_meshes(tiny_data, tmp_path)
         mesh.export(onet / "meshes" / synset / f"{model}.off")  # trimesh's writer, like ONet's
     corrupt = f"{shapes[1][0]}/{shapes[1][1]}"
     (onet / "meshes" / f"{corrupt}.off").write_text("OFF\n3 1 0\n0 0 0\n")
-    summary = evaluate(onet, tiny_data, split, tmp_path / "eval", n_samples=20_000, bootstrap=50, progress=False)
+    summary = evaluate(
+        onet, tiny_data, split, tmp_path / "eval", n_samples=20_000, bootstrap=50, progress=False
+    )
     missing = f"{shapes[0][0]}/{shapes[0][1]}"
     assert summary["missing"] == [missing] and summary["unreadable"] == [corrupt] and summary["n_empty"] == 2
     rows = {f"{r['synset']}/{r['model']}": r for r in read_rows(tmp_path / "eval" / "per_shape.csv")}
@@ -146,4 +154,7 @@ def test_eval_errors(tiny_data, tmp_path):
 
     with pytest.raises(FileNotFoundError):
         evaluate(tmp_path / "nope", tiny_data, "test", tmp_path / "eval", progress=False)
-    assert main(["eval", "--meshes", str(tmp_path / "nope"), "--data", str(tiny_data), "--out", str(tmp_path)]) == 2
+    assert (
+        main(["eval", "--meshes", str(tmp_path / "nope"), "--data", str(tiny_data), "--out", str(tmp_path)])
+        == 2
+    )

@@ -15,9 +15,16 @@ def test_grid_selects_on_validation_writes_tables_and_resumes(tiny_data, tmp_pat
     from aonet.experiment import run_experiment
     from aonet.extract import ExtractOptions
 
-    kw = dict(categories=["chair", "table"], variants=["none", "attn12"], preset="tiny", max_steps=20,
-              overrides=["train.validate_every=10"], limit=1, progress=False,
-              generate_options=ExtractOptions(resolution0=16, upsampling_steps=0))
+    kw = dict(
+        categories=["chair", "table"],
+        variants=["none", "attn12"],
+        preset="tiny",
+        max_steps=20,
+        overrides=["train.validate_every=10"],
+        limit=1,
+        progress=False,
+        generate_options=ExtractOptions(resolution0=16, upsampling_steps=0),
+    )
     result = run_experiment(tiny_data, tmp_path / "exp", **kw)
     exp = tmp_path / "exp"
     assert len(result["cells"]) == 4

@@ -84,7 +84,9 @@ def test_refinement_through_a_model_field():
 
     model = _DecoderOnly()
     plain, _ = ExtractOptions(resolution0=16, upsampling_steps=1, bf16=False).extract(model, model.code)
-    refined, stats = ExtractOptions(resolution0=16, upsampling_steps=1, refine_steps=3).extract(model, model.code)
+    refined, stats = ExtractOptions(resolution0=16, upsampling_steps=1, refine_steps=3).extract(
+        model, model.code
+    )
     assert stats["seconds"]["refine"] > 0 and len(refined.faces) == len(plain.faces)
     assert not np.allclose(refined.vertices, plain.vertices)
 

@@ -96,7 +96,9 @@ def test_inward_oriented_mesh_is_still_inside():
 def test_surface_samples_on_surface_with_unit_normals(mesh):
     points, normals = sample_surface(mesh, 20_000, seed=0)
     assert points.shape == normals.shape == (20_000, 3)
-    dist, face, _ = pcu.closest_points_on_mesh(points.astype(np.float64), np.asarray(mesh.vertices), np.asarray(mesh.faces))
+    dist, face, _ = pcu.closest_points_on_mesh(
+        points.astype(np.float64), np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    )
     assert np.abs(dist).max() < 1e-4
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-6)
     # each normal is the normal of the face the point lies on (up to coplanar neighbours)
@@ -134,7 +136,10 @@ def test_inside_knows_the_inside_of_a_sphere_and_a_box_under_every_setting():
     radius = np.linalg.norm(points, axis=1)
     box = trimesh.creation.box(extents=(0.6, 0.4, 0.2))
     depth = (np.array([0.3, 0.2, 0.1]) - np.abs(points)).min(axis=1)  # > 0 inside the box
-    for mesh, truth, clear in ((sphere, radius < 0.4, np.abs(radius - 0.4) > 0.01), (box, depth > 0, np.abs(depth) > 1e-3)):
+    for mesh, truth, clear in (
+        (sphere, radius < 0.4, np.abs(radius - 0.4) > 0.01),
+        (box, depth > 0, np.abs(depth) > 1e-3),
+    ):
         inward = trimesh.Trimesh(mesh.vertices, mesh.faces[:, ::-1], process=False)
         for m in (mesh, inward):
             for dtype in ("float32", "float64"):
@@ -152,7 +157,9 @@ def test_winding_number_sign_follows_orientation_and_overlaps_count_twice():
     box = trimesh.creation.box(extents=(0.4, 0.4, 0.4))
     centre = np.zeros((1, 3))
     assert winding_number(box.vertices, box.faces, centre)[0] == pytest.approx(1.0, abs=1e-3)
-    assert winding_number(box.vertices, box.faces[:, ::-1], centre, dtype="float64")[0] == pytest.approx(-1.0, abs=1e-6)
+    assert winding_number(box.vertices, box.faces[:, ::-1], centre, dtype="float64")[0] == pytest.approx(
+        -1.0, abs=1e-6
+    )
     both = trimesh.util.concatenate([box, box.copy().apply_translation((0.1, 0, 0))])
     assert winding_number(both.vertices, both.faces, centre)[0] == pytest.approx(2.0, abs=1e-3)
     assert inside(both.vertices, both.faces, centre).all()

@@ -32,8 +32,6 @@ def save(img: Image.Image, path, **kw):
     return path
 
 
-
-
 # ---------------------------------------------------------------------------------------------- framing
 
 
@@ -85,7 +83,11 @@ def test_transparency_composited_on_white(tmp_path, mode):
         img = img.convert("P", palette=Image.Palette.ADAPTIVE, colors=8)
         # mark the palette entry of the background as transparent
         img.info["transparency"] = img.getpixel((0, 0))
-    path = save(img, tmp_path / f"alpha_{mode}.png", **({"transparency": img.info["transparency"]} if mode == "P" else {}))
+    path = save(
+        img,
+        tmp_path / f"alpha_{mode}.png",
+        **({"transparency": img.info["transparency"]} if mode == "P" else {}),
+    )
     image, info = prepare_image(path, size=100, foreground_ratio=0.7)
     assert info.background == "alpha" and info.mode == mode
     out = np.asarray(image)
@@ -189,7 +191,9 @@ def test_tiny_and_oversized(tmp_path):
 
 def test_truncated_jpeg(tmp_path):
     buf = io.BytesIO()
-    Image.fromarray(np.random.default_rng(0).integers(0, 255, (256, 256, 3), dtype=np.uint8)).save(buf, "JPEG")
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (256, 256, 3), dtype=np.uint8)).save(
+        buf, "JPEG"
+    )
     path = tmp_path / "cut.jpg"
     path.write_bytes(buf.getvalue()[:2000])
     with pytest.raises(AonetError, match=r"cut\.jpg: truncated"):

@@ -47,7 +47,12 @@ def built(tmp_path_factory) -> Path:
     trimesh.creation.capsule(radius=0.2, height=0.6).export(src / "lamp" / "pill.obj")
     trimesh.creation.annulus(r_min=0.2, r_max=0.5, height=0.3).export(src / "lamp" / "ring.obj")
     out = tmp_path_factory.mktemp("built") / "data"
-    summary = build_dataset(src, out, settings=BuildSettings(n_views=2, img_size=64, n_points=2000, n_surface=1000), progress=False)
+    summary = build_dataset(
+        src,
+        out,
+        settings=BuildSettings(n_views=2, img_size=64, n_points=2000, n_surface=1000),
+        progress=False,
+    )
     assert summary.built == 6 and not summary.failed
     return out
 
@@ -63,7 +68,9 @@ def test_split_lists_parse_as_onet_does(built):
         for c, m in models:
             folder = built / c / m
             assert m and (folder / "points.npz").is_file(), f"{split}.lst of {c}: ONet reads model {m!r}"
-            assert (folder / "pointcloud.npz").is_file() and (folder / "img_choy2016" / "cameras.npz").is_file()
+            assert (folder / "pointcloud.npz").is_file() and (
+                folder / "img_choy2016" / "cameras.npz"
+            ).is_file()
         assert sorted(models) == sorted(ShapeNetDataset(built, split, img_size=32).models)
         listed += models
     folders = [(c.name, m.name) for c in built.iterdir() if c.is_dir() for m in c.iterdir() if m.is_dir()]
@@ -134,7 +141,11 @@ def test_export_loads_strictly_into_onet_and_converts_back(tmp_path, capsys):
     out = tmp_path / "onet" / "model_best.pt"
     result = run_cli(["export-onet", run, out], capsys)
     assert result.code == 0, result.stderr
-    assert "z_dim 0" in result.stdout and "img_size 224" in result.stdout and "decoder_kwargs" not in result.stdout
+    assert (
+        "z_dim 0" in result.stdout
+        and "img_size 224" in result.stdout
+        and "decoder_kwargs" not in result.stdout
+    )
     ckpt = torch.load(out, map_location="cpu", weights_only=True)
     assert list(ckpt) == ["model"]
     assert ckpt["model"]["decoder.block0.fc_0.weight"].shape == (256, 256, 1)
@@ -149,7 +160,10 @@ def test_export_loads_strictly_into_onet_and_converts_back(tmp_path, capsys):
             expected, got = ref(points, images), model(points, images)
         scale = expected.abs().max().item()
         relative = (got - expected).abs().max().item() / scale
-        print(f"{mode}: max |logit| {scale:.3g}, max difference / max |logit| {relative:.2e}", file=sys.__stderr__)
+        print(
+            f"{mode}: max |logit| {scale:.3g}, max difference / max |logit| {relative:.2e}",
+            file=sys.__stderr__,
+        )
         assert 1.0 < scale < 1e3 and relative <= 1e-5, mode
     # convert-onet of the export restores the weights bit for bit
     assert run_cli(["convert-onet", out, tmp_path / "back"], capsys).code == 0

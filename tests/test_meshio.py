@@ -1,5 +1,5 @@
-"""Strict mesh reading and writing (aonet.meshio): what it accepts equals what the previous reader and trimesh read; what
-it refuses (cut files, bad indices, non-finite coordinates) is refused with the problem named."""
+"""Strict mesh reading and writing (aonet.meshio): what it accepts equals what the previous reader and trimesh
+read; what it refuses (cut files, bad indices, non-finite coordinates) is refused with the problem named."""
 
 from __future__ import annotations
 
@@ -78,7 +78,9 @@ def test_every_cut_of_a_file_is_detected_but_inside_its_last_number(sphere, tmp_
         with pytest.raises(MeshFileError) as info:
             parse_off(data[:cut].decode())
         assert info.value.kind in ("truncated", "unreadable"), (cut, info.value)
-    assert len(parse_off(data[: len(data) - 1].decode())[1]) == len(sphere.faces)  # only the newline cut: same mesh
+    assert len(parse_off(data[: len(data) - 1].decode())[1]) == len(
+        sphere.faces
+    )  # only the newline cut: same mesh
 
 
 def test_other_formats_get_the_same_checks(sphere, tmp_path):
@@ -123,7 +125,9 @@ def test_export_off_is_write_off_and_formats_round_trip(sphere, tmp_path):
     for fmt in MESH_FORMATS:
         back = load_mesh(export_mesh(sphere, tmp_path / f"m.{fmt}"))
         assert len(back.faces) == len(sphere.faces), fmt
-        np.testing.assert_allclose(back.vertices[back.faces], sphere.vertices[sphere.faces], atol=1e-6)  # same triangles
+        np.testing.assert_allclose(
+            back.vertices[back.faces], sphere.vertices[sphere.faces], atol=1e-6
+        )  # same triangles
     with pytest.raises(AonetError, match="empty"):
         export_mesh(trimesh.Trimesh(), tmp_path / "e.off")
 
@@ -137,7 +141,9 @@ def test_load_mesh_reads_every_listed_extension_and_the_up_axis(tmp_path):
         box.export(tmp_path / f"b{ext}")
         ours = load_mesh(tmp_path / f"b{ext}")
         theirs = trimesh.load(tmp_path / f"b{ext}", force="mesh", process=False)
-        assert np.array_equal(ours.vertices, theirs.vertices) and np.array_equal(ours.faces, theirs.faces), ext
+        assert np.array_equal(ours.vertices, theirs.vertices) and np.array_equal(ours.faces, theirs.faces), (
+            ext
+        )
     np.testing.assert_allclose(load_mesh(tmp_path / "b.off", up="z").extents, [0.2, 0.6, 0.4])  # z-up -> y-up
 
 
@@ -153,6 +159,10 @@ def test_load_mesh_errors_name_the_file(sphere, tmp_path):
         with pytest.raises(MeshFileError) as info:
             load_mesh(tmp_path / name, max_abs_coordinate=1e4)
         assert info.value.kind == kind and says in str(info.value), name
-        assert str(tmp_path / name) in str(info.value) and info.value.reason == str(info.value).split(": ", 1)[1]
+        assert (
+            str(tmp_path / name) in str(info.value) and info.value.reason == str(info.value).split(": ", 1)[1]
+        )
     assert len(load_mesh(tmp_path / "far.off").faces) == len(sphere.faces)  # no bound unless asked
-    assert len(load_mesh(tmp_path / "x.off", b"OFF\n0 0 0\n").faces) == 0  # bytes already read; no faces is a mesh
+    assert (
+        len(load_mesh(tmp_path / "x.off", b"OFF\n0 0 0\n").faces) == 0
+    )  # bytes already read; no faces is a mesh

@@ -101,7 +101,8 @@ def test_surface_metrics_equal_naive_computation():
     assert M.chamfer_l1(pred, gt) == pytest.approx(out["chamfer_l1"], rel=1e-6)
     unit = lambda v: v / np.linalg.norm(v, axis=1, keepdims=True)  # noqa: E731
     nc = 0.5 * (
-        np.abs((unit(n_pred) * unit(n_gt)[acc_i]).sum(1)).mean() + np.abs((unit(n_gt) * unit(n_pred)[com_i]).sum(1)).mean()
+        np.abs((unit(n_pred) * unit(n_gt)[acc_i]).sum(1)).mean()
+        + np.abs((unit(n_gt) * unit(n_pred)[com_i]).sum(1)).mean()
     )
     assert out["normal_consistency"] == pytest.approx(nc, rel=1e-5)
     precision, recall = (acc_d < 0.3).mean(), (com_d < 0.3).mean()
@@ -136,7 +137,12 @@ def _test_meshes() -> dict[str, trimesh.Trimesh]:
     mixed = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
     flip = np.random.default_rng(0).random(len(mixed.faces)) < 0.2
     mixed.faces[flip] = mixed.faces[flip][:, ::-1]  # no longer a closed cycle: the fast path must step aside
-    return {"union": union, "capsule": trimesh.creation.capsule(height=0.4, radius=0.2), "inward": inward, "mixed": mixed}
+    return {
+        "union": union,
+        "capsule": trimesh.creation.capsule(height=0.4, radius=0.2),
+        "inward": inward,
+        "mixed": mixed,
+    }
 
 
 @pytest.mark.parametrize("name", ["union", "capsule", "inward", "mixed"])

@@ -63,7 +63,11 @@ def blobs_field(seed: int = 0, n: int = 6):
 
 
 def same_mesh(a: trimesh.Trimesh, b: trimesh.Trimesh, atol: float = 1e-6) -> bool:
-    return a.faces.shape == b.faces.shape and np.array_equal(a.faces, b.faces) and np.allclose(a.vertices, b.vertices, atol=atol)
+    return (
+        a.faces.shape == b.faces.shape
+        and np.array_equal(a.faces, b.faces)
+        and np.allclose(a.vertices, b.vertices, atol=atol)
+    )
 
 
 # ---------------------------------------------------------------------------------------- naive reference MISE
@@ -75,7 +79,10 @@ class NaiveMise:
         self.cells = resolution0 << depth
         size0 = 1 << depth
         # voxel: [origin (x, y, z), level, children (list of 8 voxel ids) or None]
-        self.voxels = [[(i * size0, j * size0, k * size0), 0, None] for i, j, k in itertools.product(range(resolution0), repeat=3)]
+        self.voxels = [
+            [(i * size0, j * size0, k * size0), 0, None]
+            for i, j, k in itertools.product(range(resolution0), repeat=3)
+        ]
         self.points: dict[tuple[int, int, int], float | None] = {}
         for ijk in itertools.product(range(resolution0 + 1), repeat=3):
             self.points[tuple(size0 * c for c in ijk)] = None
@@ -120,9 +127,13 @@ class NaiveMise:
             self.voxels[vid][2] = []
             for a, b, c in itertools.product(range(2), repeat=3):
                 self.voxels[vid][2].append(len(self.voxels))
-                self.voxels.append([(origin[0] + a * size, origin[1] + b * size, origin[2] + c * size), lvl + 1, None])
+                self.voxels.append(
+                    [(origin[0] + a * size, origin[1] + b * size, origin[2] + c * size), lvl + 1, None]
+                )
             for a, b, c in itertools.product(range(3), repeat=3):
-                self.points.setdefault((origin[0] + a * size, origin[1] + b * size, origin[2] + c * size), None)
+                self.points.setdefault(
+                    (origin[0] + a * size, origin[1] + b * size, origin[2] + c * size), None
+                )
 
     def to_dense(self):
         """ONet's fill: a missing value is the previous one along x, then along y, then along z."""
@@ -195,7 +206,9 @@ def test_mise_misses_features_between_coarse_samples_as_onet_does():
     assert len(extract_mesh(field, dense=128, chunk=BIG)[0].faces) > 0
 
 
-@pytest.mark.parametrize("field", [sphere_field, blobs_field(0), blobs_field(1, n=10)], ids=["sphere", "blobs", "blobs10"])
+@pytest.mark.parametrize(
+    "field", [sphere_field, blobs_field(0), blobs_field(1, n=10)], ids=["sphere", "blobs", "blobs10"]
+)
 def test_mise_equals_naive_octree_restatement(field):
     """Same points per round as an explicit octree following ONet's rules; same mesh as its x/y/z fill."""
     values, counts = mise(
@@ -219,13 +232,17 @@ def test_marching_cubes_crop_gives_the_uncropped_mesh():
     x, y, z = np.meshgrid(axis, axis, axis, indexing="ij")
     level = probability_to_logit(0.2)
     for centre in ((0.15, -0.1, 0.2), (0.4, 0.0, -0.45)):  # inside the box; cut by the box's faces
-        r = np.sqrt(((x - centre[0]) / 1.0) ** 2 + ((y - centre[1]) / 0.6) ** 2 + ((z - centre[2]) / 0.8) ** 2)
+        r = np.sqrt(
+            ((x - centre[0]) / 1.0) ** 2 + ((y - centre[1]) / 0.6) ** 2 + ((z - centre[2]) / 0.8) ** 2
+        )
         grid = (50.0 * (0.25 - r)).astype(np.float32)
         vertices, faces = marching_cubes(grid, level, 1.1)
         padded = np.pad(grid, 1, constant_values=PAD_VALUE)
         ref_v, ref_f, _, _ = skimage_marching_cubes(padded, level, gradient_direction="ascent")
         assert len(faces) > 100 and np.array_equal(faces, ref_f)
-        np.testing.assert_allclose(vertices, lattice_to_points(ref_v.astype(np.float64) - 1.0, 64, 1.1), atol=1e-6)
+        np.testing.assert_allclose(
+            vertices, lattice_to_points(ref_v.astype(np.float64) - 1.0, 64, 1.1), atol=1e-6
+        )
 
 
 def test_empty_and_full_fields():
@@ -318,6 +335,11 @@ def test_mise_is_model_free():
     import subprocess
     import sys
 
-    code = "import sys, aonet.mise; bad = [m for m in sys.modules if m.startswith(('aonet.models', 'aonet.extract'))]; print(bad)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    code = (
+        "import sys, aonet.mise; "
+        "print([m for m in sys.modules if m.startswith(('aonet.models', 'aonet.extract'))])"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True
+    )
     assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -190,7 +190,10 @@ def test_fused_train_cbn_relu_under_bf16_autocast_is_as_accurate_as_textbook():
 def test_adain_normalises_per_sample():
     torch.manual_seed(0)
     norm = ConditionalNorm(8, 16, norm="adain")
-    x = torch.randn(3, 200, 16) * torch.tensor([1.0, 5.0, 0.1])[:, None, None] + torch.tensor([0.0, 3.0, -2.0])[:, None, None]
+    x = (
+        torch.randn(3, 200, 16) * torch.tensor([1.0, 5.0, 0.1])[:, None, None]
+        + torch.tensor([0.0, 3.0, -2.0])[:, None, None]
+    )
     y = norm(x, torch.randn(3, 8))  # gamma = 1, beta = 0 at init
     torch.testing.assert_close(y.mean(1), torch.zeros(3, 16), atol=1e-5, rtol=0)
     var = x.var(1, unbiased=False)
@@ -234,7 +237,11 @@ def test_tiny_attention_composes():
 @pytest.mark.parametrize(
     "images, points, match",
     [
-        (torch.rand(2, 64, 64), torch.rand(2, 10, 3), r"images: expected a \(B, 3, H, W\).*got \(2, 64, 64\)"),
+        (
+            torch.rand(2, 64, 64),
+            torch.rand(2, 10, 3),
+            r"images: expected a \(B, 3, H, W\).*got \(2, 64, 64\)",
+        ),
         (torch.rand(2, 1, 64, 64), torch.rand(2, 10, 3), r"got \(2, 1, 64, 64\)"),
         (torch.randint(0, 255, (2, 3, 64, 64), dtype=torch.uint8), torch.rand(2, 10, 3), "floating-point"),
         (torch.rand(2, 3, 64, 64), torch.rand(2, 10), r"points: expected a \(B, T, 3\).*got \(2, 10\)"),
@@ -299,7 +306,11 @@ def test_parameter_counts_cover_every_parameter(preset):
     model = build_model(preset)
     rows = model.parameter_counts()
     assert sum(n for _, n in rows) == sum(p.numel() for p in model.parameters())
-    assert len(rows) == len({name for name, _ in rows}) == 5 + len(model.encoder.attention) + len(model.decoder.blocks)
+    assert (
+        len(rows)
+        == len({name for name, _ in rows})
+        == 5 + len(model.encoder.attention) + len(model.decoder.blocks)
+    )
 
 
 def test_folded_compile_falls_back_to_eager_with_a_warning(monkeypatch, caplog):
@@ -355,7 +366,9 @@ def _textbook_decoder(dec: OccupancyDecoder, points: torch.Tensor, c: torch.Tens
     return dec.fc_out(_textbook_cbn_relu(dec.norm, net, c)).squeeze(-1)
 
 
-def _train_steps(dec: nn.Module, forward, steps: int = 2) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
+def _train_steps(
+    dec: nn.Module, forward, steps: int = 2
+) -> tuple[list[torch.Tensor], dict[str, torch.Tensor]]:
     """`steps` SGD steps of a BCE loss on a seeded batch -> (losses, state dict after the steps). (SGD, not Adam:
     biases that feed a BatchNorm have a zero gradient in exact arithmetic, and Adam would scale its rounding up
     to the learning rate.)"""
@@ -383,7 +396,9 @@ def test_fused_flag_off_is_the_plain_autograd_path_and_on_agrees_within_rounding
     fused = copy.deepcopy(base)
     from aonet.models.fused import set_fused
 
-    assert set_fused(fused, True) == 2 * 2 + 1 and all(m.fused for m in fused.modules() if isinstance(m, ConditionalNorm))
+    assert set_fused(fused, True) == 2 * 2 + 1 and all(
+        m.fused for m in fused.modules() if isinstance(m, ConditionalNorm)
+    )
     ref_losses, ref_state = _train_steps(copy.deepcopy(base), _textbook_decoder)
     plain_losses, plain_state = _train_steps(copy.deepcopy(base), lambda d, p, c: d(p, c))
     fused_losses, fused_state = _train_steps(fused, lambda d, p, c: d(p, c))
@@ -475,7 +490,10 @@ def test_decoder_registry_builds_saves_and_loads_a_new_decoder(monkeypatch, tmp_
     model = build_model(cfg).eval()
     assert isinstance(model.decoder, _ToyDecoder)
     rows = model.parameter_counts()
-    assert sum(n for _, n in rows) == n_params(model) and ("decoder.fc_in", n_params(model.decoder.fc_in)) in rows
+    assert (
+        sum(n for _, n in rows) == n_params(model)
+        and ("decoder.fc_in", n_params(model.decoder.fc_in)) in rows
+    )
     save_model(model, tmp_path / "run")
     loaded = load_model(tmp_path / "run")
     assert isinstance(loaded.decoder, _ToyDecoder) and loaded.config.decoder == "toy"

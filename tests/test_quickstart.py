@@ -43,7 +43,9 @@ def test_a_model_stopped_by_the_safety_limit_is_reported_degraded_and_a_rerun_tr
 ):
     from aonet.quickstart import FAST, run_quickstart
 
-    small = dataclasses.replace(FAST, categories=("chair",), variants=("none",), max_steps=12, validate_every=6)
+    small = dataclasses.replace(
+        FAST, categories=("chair",), variants=("none",), max_steps=12, validate_every=6
+    )
     out = tmp_path / "qs"
     with caplog.at_level(logging.WARNING, logger="aonet"):
         run_quickstart(out, dataclasses.replace(small, train_seconds=1e-6), progress=False)
@@ -57,14 +59,18 @@ def test_a_model_stopped_by_the_safety_limit_is_reported_degraded_and_a_rerun_tr
     mesh = next((out / "gen" / "none" / "meshes").rglob("*.off"))
     before = mesh.stat().st_mtime_ns
 
-    run_quickstart(out, small, progress=False)  # same folder, generous limit: trains on, regenerates, no warning
+    run_quickstart(
+        out, small, progress=False
+    )  # same folder, generous limit: trains on, regenerates, no warning
     summary = json.loads((out / "runs" / "none" / "summary.json").read_text())
     assert (summary["step"], summary["stopped"]) == (small.max_steps, "max_steps")
     assert "Warning" not in (out / "report.md").read_text()
     assert mesh.stat().st_mtime_ns != before  # the degraded model's meshes were replaced
 
 
-@pytest.mark.parametrize("option, value", [("--steps", "0"), ("--train-seconds", "-5"), ("--train-seconds", "nan")])
+@pytest.mark.parametrize(
+    "option, value", [("--steps", "0"), ("--train-seconds", "-5"), ("--train-seconds", "nan")]
+)
 def test_bad_step_and_time_options_are_one_line_errors_before_any_work(tmp_path, capsys, option, value):
     from badinput import assert_clean_failure, run_cli
 

@@ -29,8 +29,6 @@ def photo(colour=(200, 30, 30), box=(30, 40, 110, 160), size=(200, 180)) -> np.n
     return a
 
 
-
-
 def make_run(path, seed: int = 0, preset: str = "tiny"):
     torch.manual_seed(seed)
     model = aonet.build_model(preset)
@@ -75,14 +73,18 @@ def test_keep_freed_memory(monkeypatch):
         return
     # page faults of five allocations of one decoder activation (bf16, 32 x 2048 x 256 = 32 MiB) in the steady
     # state (after ten: the heap first grows), in fresh processes with and without the setting
-    code = ("import resource, torch; from aonet.device import keep_freed_memory; keep_freed_memory(); "
-            "shape = (32, 2048, 256); step = lambda: float(torch.ones(shape, dtype=torch.bfloat16).sum()); "
-            "[step() for _ in range(10)]; f = resource.getrusage(resource.RUSAGE_SELF).ru_minflt; "
-            "[step() for _ in range(5)]; print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f)")
+    code = (
+        "import resource, torch; from aonet.device import keep_freed_memory; keep_freed_memory(); "
+        "shape = (32, 2048, 256); step = lambda: float(torch.ones(shape, dtype=torch.bfloat16).sum()); "
+        "[step() for _ in range(10)]; f = resource.getrusage(resource.RUSAGE_SELF).ru_minflt; "
+        "[step() for _ in range(5)]; print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f)"
+    )
     faults = {}
     for setting in ("1", "0"):
         env = {**os.environ, "AONET_KEEP_FREED_MEMORY": setting}
-        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+        run = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+        )
         faults[setting] = int(run.stdout)
     assert faults["1"] < faults["0"] / 4, faults  # glibc default: ~8k faults per allocation; kept: ~none
 
@@ -91,8 +93,14 @@ def test_reconstruct_accepts_all_input_kinds(rec, tmp_path):
     a = photo()
     path = tmp_path / "p.png"
     Image.fromarray(a).save(path)
-    inputs = [path, str(path), Image.fromarray(a), a, torch.from_numpy(a).permute(2, 0, 1).float() / 255,
-              path.read_bytes()]
+    inputs = [
+        path,
+        str(path),
+        Image.fromarray(a),
+        a,
+        torch.from_numpy(a).permute(2, 0, 1).float() / 255,
+        path.read_bytes(),
+    ]
     meshes = [rec.reconstruct(x) for x in inputs]
     assert all(isinstance(m, trimesh.Trimesh) for m in meshes)
     assert len(meshes[0].faces) > 0
@@ -105,7 +113,9 @@ def test_run_reports_stages_and_framed_image(rec):
     assert result.route.reason == "single" and result.route.model == "default"
     assert set(result.timings) >= {"prepare", "encode", "extract", "field", "marching_cubes", "total"}
     assert result.timings["total"] >= result.timings["extract"] > 0
-    assert result.image.shape == (3, 64, 64) and 0 <= float(result.image.min()) <= float(result.image.max()) <= 1
+    assert (
+        result.image.shape == (3, 64, 64) and 0 <= float(result.image.min()) <= float(result.image.max()) <= 1
+    )
     assert result.stats["cells"] == 16
     assert result.mesh.is_watertight
 
@@ -151,9 +161,15 @@ def test_reconstruct_files_goes_on_past_bad_files(rec, tmp_path):
     Image.fromarray(photo(colour=(0, 90, 200))).save(tmp_path / "b" / "x.png")  # same stem
     (tmp_path / "bad.png").write_bytes(b"")
     seen = []
-    outcomes = reconstruct_files(rec, [tmp_path / "a" / "x.png", tmp_path / "bad.png", tmp_path / "b" / "x.png"],
-                                 tmp_path / "out", file_type="off", save_input=True, progress=False,
-                                 on_result=seen.append)
+    outcomes = reconstruct_files(
+        rec,
+        [tmp_path / "a" / "x.png", tmp_path / "bad.png", tmp_path / "b" / "x.png"],
+        tmp_path / "out",
+        file_type="off",
+        save_input=True,
+        progress=False,
+        on_result=seen.append,
+    )
     assert seen == outcomes and [o.error is None for o in outcomes] == [True, False, True]
     assert "empty file" in outcomes[1].error and not outcomes[1].error.startswith(str(tmp_path))
     assert [o.output.name for o in (outcomes[0], outcomes[2])] == ["x.off", "x_1.off"]
@@ -166,11 +182,20 @@ def test_expand_inputs(tmp_path):
     for name in ("b.png", "a.jpg", "notes.txt"):
         (tmp_path / "d" / name).write_bytes(b"x")
     (tmp_path / "empty").mkdir()
-    paths, problems = expand_inputs([str(tmp_path / "d"), str(tmp_path / "d" / "*.png"), str(tmp_path / "empty"),
-                                     str(tmp_path / "none*.png"), str(tmp_path / "missing.png")])
+    paths, problems = expand_inputs(
+        [
+            str(tmp_path / "d"),
+            str(tmp_path / "d" / "*.png"),
+            str(tmp_path / "empty"),
+            str(tmp_path / "none*.png"),
+            str(tmp_path / "missing.png"),
+        ]
+    )
     assert [p.name for p in paths] == ["a.jpg", "b.png", "missing.png"]
-    assert [why for _, why in problems] == ["folder holds no image files (.png, .jpg, .jpeg, .bmp, .gif, .tif, "
-                                            ".tiff, .webp, .ppm, .pgm, .pbm)", "pattern matches no files"]
+    assert [why for _, why in problems] == [
+        "folder holds no image files (.png, .jpg, .jpeg, .bmp, .gif, .tif, .tiff, .webp, .ppm, .pgm, .pbm)",
+        "pattern matches no files",
+    ]
 
 
 # ---------------------------------------------------------------------------------------------- ensemble
@@ -182,11 +207,23 @@ def ensemble(tmp_path_factory, run_dir):
     make_run(root / "chair", seed=1)
     make_run(root / "lamp", seed=2)
     torch.manual_seed(0)
-    router = Router(RouterConfig(categories=["03001627", "03636649"], category_names={"03001627": "chair",
-                                 "03636649": "lamp"}, img_size=32, width=8, blocks=(1, 1, 1, 1)))
+    router = Router(
+        RouterConfig(
+            categories=["03001627", "03636649"],
+            category_names={"03001627": "chair", "03636649": "lamp"},
+            img_size=32,
+            width=8,
+            blocks=(1, 1, 1, 1),
+        )
+    )
     save_router(router, root / "router")
-    manifest = write_manifest(root / "ensemble.json", {"chair": "chair", "03636649": "lamp"}, router="router",
-                              fallback=str(run_dir), threshold=0.0)
+    manifest = write_manifest(
+        root / "ensemble.json",
+        {"chair": "chair", "03636649": "lamp"},
+        router="router",
+        fallback=str(run_dir),
+        threshold=0.0,
+    )
     return root, manifest
 
 
@@ -214,11 +251,14 @@ def test_ensemble_routes_by_router_override_and_fallback(ensemble):
     assert sorted(rec.categories) == ["03001627", "03636649"]
     router = load_router(root / "router")
     result = rec.run(photo())
-    probs = router.predict(torch.nn.functional.interpolate(result.image[None], size=(32, 32), mode="bilinear",
-                                                           antialias=True))[0]
+    probs = router.predict(
+        torch.nn.functional.interpolate(result.image[None], size=(32, 32), mode="bilinear", antialias=True)
+    )[0]
     assert result.route.reason == "router"
     assert result.route.model == router.categories[int(probs.argmax())]
-    assert [t[1] for t in result.route.top] == [["chair", "lamp"][int(i)] for i in probs.argsort(descending=True)]
+    assert [t[1] for t in result.route.top] == [
+        ["chair", "lamp"][int(i)] for i in probs.argsort(descending=True)
+    ]
     assert abs(sum(t[2] for t in result.route.top) - 1) < 1e-5
     # the routed model is the one that made the mesh
     code = rec.encode(result.image[None], result.route.model)[0]
@@ -267,9 +307,27 @@ def write_inputs(folder):
 def test_cli_batch_goes_on_past_bad_files(run_dir, tmp_path, capsys):
     inputs = write_inputs(tmp_path / "in")
     out = tmp_path / "out"
-    code = main(["reconstruct", str(inputs), str(inputs / "more" / "*.png"), str(tmp_path / "missing.png"),
-                 "-o", str(out), "--run", str(run_dir), "--format", "ply", "--resolution0", "8",
-                 "--upsampling-steps", "1", "--device", "cpu", "--save-input"])
+    code = main(
+        [
+            "reconstruct",
+            str(inputs),
+            str(inputs / "more" / "*.png"),
+            str(tmp_path / "missing.png"),
+            "-o",
+            str(out),
+            "--run",
+            str(run_dir),
+            "--format",
+            "ply",
+            "--resolution0",
+            "8",
+            "--upsampling-steps",
+            "1",
+            "--device",
+            "cpu",
+            "--save-input",
+        ]
+    )
     captured = capsys.readouterr()
     assert code == 1
     written = sorted(p.name for p in out.glob("*.ply"))
@@ -277,10 +335,16 @@ def test_cli_batch_goes_on_past_bad_files(run_dir, tmp_path, capsys):
     assert (out / "good_input.png").is_file()
     assert len(trimesh.load(out / "good.ply").faces) > 0
     assert "5 of 12 image(s) reconstructed" in captured.out
-    failed = captured.err[captured.err.index("7 failed:"):]
-    for name, reason in [("text.jpg", "not an image"), ("zero.png", "empty file"), ("truncated.png", "truncated"),
-                         ("one.png", "too small"), ("bomb.png", "decompression bomb"), ("anim.gif", "animated"),
-                         ("missing.png", "no such file")]:
+    failed = captured.err[captured.err.index("7 failed:") :]
+    for name, reason in [
+        ("text.jpg", "not an image"),
+        ("zero.png", "empty file"),
+        ("truncated.png", "truncated"),
+        ("one.png", "too small"),
+        ("bomb.png", "decompression bomb"),
+        ("anim.gif", "animated"),
+        ("missing.png", "no such file"),
+    ]:
         line = next(line for line in failed.splitlines() if name in line)
         assert reason in line, line
 
@@ -289,15 +353,44 @@ def test_cli_all_good_and_options(run_dir, tmp_path, capsys):
     Image.fromarray(photo()).save(tmp_path / "a.png")
     frames = [Image.fromarray(photo(colour=c)).convert("P") for c in ((200, 0, 0), (0, 0, 200))]
     frames[0].save(tmp_path / "anim.gif", save_all=True, append_images=frames[1:], duration=50)
-    code = main(["reconstruct", str(tmp_path / "a.png"), str(tmp_path / "anim.gif"), "-o", str(tmp_path / "o"),
-                 "--run", str(run_dir), "--dense", "24", "--simplify", "200", "--first-frame", "--threshold", "0.3",
-                 "--foreground-ratio", "0.6", "--device", "cpu"])
+    code = main(
+        [
+            "reconstruct",
+            str(tmp_path / "a.png"),
+            str(tmp_path / "anim.gif"),
+            "-o",
+            str(tmp_path / "o"),
+            "--run",
+            str(run_dir),
+            "--dense",
+            "24",
+            "--simplify",
+            "200",
+            "--first-frame",
+            "--threshold",
+            "0.3",
+            "--foreground-ratio",
+            "0.6",
+            "--device",
+            "cpu",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     mesh = trimesh.load(tmp_path / "o" / "a.obj", force="mesh")
     assert 0 < len(mesh.faces) < 2000  # 7496 faces without --simplify
     with pytest.raises(SystemExit) as refused:  # refused by argparse, before the model is loaded
-        main(["reconstruct", str(tmp_path / "a.png"), "-o", str(tmp_path / "o"), "--run", str(run_dir),
-              "--threshold", "1.5"])
+        main(
+            [
+                "reconstruct",
+                str(tmp_path / "a.png"),
+                "-o",
+                str(tmp_path / "o"),
+                "--run",
+                str(run_dir),
+                "--threshold",
+                "1.5",
+            ]
+        )
     assert refused.value.code == 2
     assert "threshold" in capsys.readouterr().err
 
@@ -305,8 +398,22 @@ def test_cli_all_good_and_options(run_dir, tmp_path, capsys):
 def test_cli_ensemble_prints_route(ensemble, tmp_path, capsys):
     _, manifest = ensemble
     Image.fromarray(photo()).save(tmp_path / "a.png")
-    code = main(["reconstruct", str(tmp_path / "a.png"), "-o", str(tmp_path / "o"), "--ensemble", str(manifest),
-                 "--resolution0", "8", "--upsampling-steps", "1", "--device", "cpu"])
+    code = main(
+        [
+            "reconstruct",
+            str(tmp_path / "a.png"),
+            "-o",
+            str(tmp_path / "o"),
+            "--ensemble",
+            str(manifest),
+            "--resolution0",
+            "8",
+            "--upsampling-steps",
+            "1",
+            "--device",
+            "cpu",
+        ]
+    )
     out = capsys.readouterr()
     assert code == 0, out.err
     assert "(router; " in out.err + out.out and "chair" in out.err + out.out

@@ -16,7 +16,7 @@ from aonet.retrieval import (
     ImageEmbedder,
     grid_shortlist,
     model_embedder,
-    nearest_neighbours,
+    nearest_embeddings,
     occupancy_mesh,
     oracle_nn,
     retrieve,
@@ -33,7 +33,11 @@ def data(tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("retrieval_data")
     build_synthetic(
-        root, ["chair", "lamp"], 5, BuildSettings(n_views=2, img_size=32, n_points=4000, n_surface=2000), progress=False
+        root,
+        ["chair", "lamp"],
+        5,
+        BuildSettings(n_views=2, img_size=32, n_points=4000, n_surface=2000),
+        progress=False,
     )
     for synset in (CHAIR, LAMP):
         source = read_split_list(root / synset / "train.lst")[1]
@@ -62,13 +66,13 @@ def test_nearest_neighbours_matches_brute_force_across_chunks():
     rng = np.random.default_rng(0)
     keys, queries = rng.normal(size=(50, 8)), rng.normal(size=(7, 8))
     keys[31] = 3.0 * queries[2]  # same direction, other length: cosine 1
-    index, similarity = nearest_neighbours(queries, keys, chunk=6)
+    index, similarity = nearest_embeddings(queries, keys, chunk=6)
     unit = lambda x: x / np.linalg.norm(x, axis=1, keepdims=True)  # noqa: E731
     brute = unit(queries) @ unit(keys).T
     assert index.tolist() == brute.argmax(axis=1).tolist() and index[2] == 31
     np.testing.assert_allclose(similarity, brute.max(axis=1), rtol=1e-5)
     tied = np.concatenate([keys[:10], keys[:10]])  # ties across chunks: the first occurrence wins
-    assert (nearest_neighbours(queries, tied, chunk=4)[0] < 10).all()
+    assert (nearest_embeddings(queries, tied, chunk=4)[0] < 10).all()
 
 
 def test_retrieval_returns_the_mesh_of_the_nearest_embedding(data, tmp_path):
@@ -88,14 +92,17 @@ def test_retrieval_returns_the_mesh_of_the_nearest_embedding(data, tmp_path):
 
     for shape in pool:
         for v, f in enumerate(_view_files(data / shape[0] / shape[1])):
-            seen[_load_image(f, 32).numpy().tobytes()] = codes[shape] + (0.0 if v else 5.0)  # view 0 off-target
+            seen[_load_image(f, 32).numpy().tobytes()] = codes[shape] + (
+                0.0 if v else 5.0
+            )  # view 0 off-target
     for test, train in target.items():
         seen[_load_image(_view_files(data / test[0] / test[1])[0], 32).numpy().tobytes()] = codes[train] * 2.0
     result = retrieve(ImageEmbedder(embed, 32, "lookup"), data, tmp_path, categories=[CHAIR, LAMP], limit=1)
     assert dict(result["pairs"]) == target
     for (synset, model), (train_synset, train_model) in target.items():
-        assert (tmp_path / "meshes" / synset / f"{model}.off").read_bytes() == \
-            (data / train_synset / train_model / "model.off").read_bytes()
+        assert (tmp_path / "meshes" / synset / f"{model}.off").read_bytes() == (
+            data / train_synset / train_model / "model.off"
+        ).read_bytes()
 
 
 def test_oracle_is_an_upper_bound_and_equals_retrieval_on_its_own_shape(data, encoder_run, tmp_path):
@@ -105,14 +112,24 @@ def test_oracle_is_an_upper_bound_and_equals_retrieval_on_its_own_shape(data, en
     pairs = dict(picks["pairs"])
     for synset in (CHAIR, LAMP):  # a copy of a training shape: identical image, so retrieval finds its source
         copy = next(m for s, m in pairs if s == synset and m.startswith("copy_of_"))
-        assert pairs[(synset, copy)] == (synset, copy[len("copy_of_"):])
+        assert pairs[(synset, copy)] == (synset, copy[len("copy_of_") :])
     oracle = oracle_nn(data, tmp_path / "oracle", categories=[CHAIR, LAMP], include=pairs, shortlist=2)
     scores = {}
     for name in ("retrieval", "oracle"):
-        summary = evaluate(tmp_path / name, data, "test", tmp_path / f"eval_{name}", n_samples=2000, bootstrap=0,
-                           progress=False)
+        summary = evaluate(
+            tmp_path / name,
+            data,
+            "test",
+            tmp_path / f"eval_{name}",
+            n_samples=2000,
+            bootstrap=0,
+            progress=False,
+        )
         assert summary["n_shapes"] == len(pairs) == 4
-        scores[name] = {(r["synset"], r["model"]): r["iou"] for r in read_rows(tmp_path / f"eval_{name}" / "per_shape.csv")}
+        scores[name] = {
+            (r["synset"], r["model"]): r["iou"]
+            for r in read_rows(tmp_path / f"eval_{name}" / "per_shape.csv")
+        }
     own = {test: value for (test, _), value in zip(oracle["pairs"], oracle["iou"], strict=True)}
     assert own == scores["oracle"]  # the oracle's own IoU is exactly the one evaluation gives its mesh
     for shape, retrieved in pairs.items():

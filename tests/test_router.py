@@ -16,13 +16,16 @@ from aonet.router import Router, RouterConfig, load_router, save_router, train_r
 
 @pytest.fixture(scope="module")
 def data_root(synthetic_data):
-    return synthetic_data(["chair", "airplane"], 5, n_views=2, img_size=64, n_points=500, n_surface=500,
-                          supersample=1)
+    return synthetic_data(
+        ["chair", "airplane"], 5, n_views=2, img_size=64, n_points=500, n_surface=500, supersample=1
+    )
 
 
 def test_save_load_roundtrip(tmp_path):
     torch.manual_seed(0)
-    router = Router(RouterConfig(categories=["03001627", "02691156"], img_size=32, width=8, blocks=(1, 1, 1, 1)))
+    router = Router(
+        RouterConfig(categories=["03001627", "02691156"], img_size=32, width=8, blocks=(1, 1, 1, 1))
+    )
     save_router(router, tmp_path / "r", metrics={"note": "x"})
     back = load_router(tmp_path / "r")
     x = torch.rand(3, 3, 32, 32)
@@ -40,8 +43,25 @@ def test_save_load_roundtrip(tmp_path):
 
 
 def test_train_router_cli_reports_per_category_accuracy(data_root, tmp_path, capsys):
-    code = main(["train-router", "--data", str(data_root), "--out", str(tmp_path / "router"), "--steps", "30",
-                 "--batch-size", "8", "--width", "8", "--img-size", "32", "--device", "cpu"])
+    code = main(
+        [
+            "train-router",
+            "--data",
+            str(data_root),
+            "--out",
+            str(tmp_path / "router"),
+            "--steps",
+            "30",
+            "--batch-size",
+            "8",
+            "--width",
+            "8",
+            "--img-size",
+            "32",
+            "--device",
+            "cpu",
+        ]
+    )
     out = capsys.readouterr().out
     assert code == 0
     assert "top-1" in out and "chair" in out and "airplane" in out
@@ -59,8 +79,15 @@ def test_head_on_trained_encoder(data_root, tmp_path):
     cfg.data.img_size = 32
     model = aonet.build_model(cfg.model)
     aonet.save_model(model, tmp_path / "run", config=cfg)
-    report = train_router(data_root, tmp_path / "router", init_run=tmp_path / "run", steps=5, batch_size=4,
-                          progress=False, device="cpu")
+    report = train_router(
+        data_root,
+        tmp_path / "router",
+        init_run=tmp_path / "run",
+        steps=5,
+        batch_size=4,
+        progress=False,
+        device="cpu",
+    )
     router = load_router(tmp_path / "router")
     assert router.config.init_run == str(tmp_path / "run") and router.img_size == 32
     # frozen: the backbone is still the run's encoder, only the linear head changed
@@ -76,9 +103,23 @@ def test_router_learns_synthetic_categories(tmp_path):
     from aonet.data import BuildSettings, build_synthetic
 
     root = tmp_path / "syn"  # 12 shapes per category: 2 unseen test shapes each (the module fixture has 1)
-    build_synthetic(root, ["chair", "airplane"], settings=BuildSettings(n_views=4, img_size=64, n_points=500, n_surface=500, supersample=1), shapes_per_category=12, progress=False)
-    report = train_router(root, tmp_path / "router", steps=300, batch_size=16, width=8, img_size=32,
-                          progress=False, device="cpu")
+    build_synthetic(
+        root,
+        ["chair", "airplane"],
+        settings=BuildSettings(n_views=4, img_size=64, n_points=500, n_surface=500, supersample=1),
+        shapes_per_category=12,
+        progress=False,
+    )
+    report = train_router(
+        root,
+        tmp_path / "router",
+        steps=300,
+        batch_size=16,
+        width=8,
+        img_size=32,
+        progress=False,
+        device="cpu",
+    )
     assert report.accuracy == 1.0, report.table()
 
 

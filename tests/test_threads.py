@@ -18,8 +18,10 @@ def stat_text(busy: int, idle: int) -> str:
     """A /proc/stat with `busy` ticks split over user/system/softirq/steal and `idle` idle ticks."""
     user, system, softirq = busy // 2, busy // 4, busy // 8
     steal = busy - user - system - softirq
-    return (f"cpu  {user} 0 {system} {idle} 0 0 {softirq} {steal} 0 0\n"
-            f"cpu0 1 2 3 4 5 6 7 8 0 0\nintr 1 2\nprocs_running 3\n")
+    return (
+        f"cpu  {user} 0 {system} {idle} 0 0 {softirq} {steal} 0 0\n"
+        f"cpu0 1 2 3 4 5 6 7 8 0 0\nintr 1 2\nprocs_running 3\n"
+    )
 
 
 # ---------------------------------------------------------------------------------------- wait policy (env)
@@ -58,12 +60,25 @@ def test_cli_sets_the_policy_before_torch_loads():
     drop = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME", "AONET_THREADS")
     base = {k: v for k, v in os.environ.items() if k not in drop}
     base["PYTHONPATH"] = str(REPO)
-    out = subprocess.run([sys.executable, "-c", probe, "info", "--preset", "tiny", "--threads", "1"], env=base,
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", probe, "info", "--preset", "tiny", "--threads", "1"],
+        env=base,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert "RESULT 300000 1 False 0" in out.stdout, out.stdout + out.stderr
-    assert "aonet: fixed by --threads/AONET_THREADS: 1 thread, bounded spin (GOMP_SPINCOUNT=300000)" in out.stderr
-    out = subprocess.run([sys.executable, "-c", probe, "info", "--preset", "tiny"],
-                         env={**base, "OMP_WAIT_POLICY": "PASSIVE"}, capture_output=True, text=True, timeout=120)
+    assert (
+        "aonet: fixed by --threads/AONET_THREADS: 1 thread, bounded spin (GOMP_SPINCOUNT=300000)"
+        in out.stderr
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe, "info", "--preset", "tiny"],
+        env={**base, "OMP_WAIT_POLICY": "PASSIVE"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert "RESULT None" in out.stdout, out.stdout + out.stderr
 
 
@@ -99,20 +114,24 @@ class FakeTorch:
 
 def test_policy_down_at_once_up_after_two_samples(monkeypatch):
     fake = FakeTorch(monkeypatch, 4)
-    seq = [(0, 0, 0),      # (wall s, own CPU s, all-CPU busy ticks); each interval is 1 s:
-           (1, 1, 400),    # 4 busy, 1 ours -> 3 others -> 1 free -> 1 thread at once
-           (2, 2, 500),    # 1 busy, 1 ours -> 4 free -> pending
-           (3, 3, 700),    # 2 busy, 1 ours -> 3 free: second higher sample -> raise to min(4, 3) = 3
-           (4, 4, 900),    # 3 free: stays
-           (5, 5, 1000),   # 4 free: pending only
-           (5.1, 5, 1000)]  # 0.1 s later: too soon to sample, nothing changes
+    seq = [
+        (0, 0, 0),  # (wall s, own CPU s, all-CPU busy ticks); each interval is 1 s:
+        (1, 1, 400),  # 4 busy, 1 ours -> 3 others -> 1 free -> 1 thread at once
+        (2, 2, 500),  # 1 busy, 1 ours -> 4 free -> pending
+        (3, 3, 700),  # 2 busy, 1 ours -> 3 free: second higher sample -> raise to min(4, 3) = 3
+        (4, 4, 900),  # 3 free: stays
+        (5, 5, 1000),  # 4 free: pending only
+        (5.1, 5, 1000),
+    ]  # 0.1 s later: too soon to sample, nothing changes
     walls, stats, cur = iter(w for w, _, _ in seq), iter(seq), {}
 
     def read_stat():
         _, cur["cpu"], busy = next(stats)
         return stat_text(busy, 10**6)
 
-    p = threads.ThreadPolicy(read_stat=read_stat, clock=lambda: next(walls), cpu_time=lambda: cur["cpu"], hz=100.0)
+    p = threads.ThreadPolicy(
+        read_stat=read_stat, clock=lambda: next(walls), cpu_time=lambda: cur["cpu"], hz=100.0
+    )
     p.ncpu = p.limit = 4
     assert [p.adapt({}) for _ in seq] == [4, 1, 1, 3, 3, 3, 3]
     assert fake.calls == [1, 3] and p.source == "auto"
@@ -124,8 +143,12 @@ def test_explicit_settings_win(monkeypatch):
 
     def policy(n: int, env: dict[str, str]) -> tuple[threads.ThreadPolicy, FakeTorch]:
         fake = FakeTorch(monkeypatch, n)
-        p = threads.ThreadPolicy(read_stat=lambda: stat_text(next(busy), 0), clock=lambda: next(walls),
-                                 cpu_time=lambda: 0.0, hz=100.0)
+        p = threads.ThreadPolicy(
+            read_stat=lambda: stat_text(next(busy), 0),
+            clock=lambda: next(walls),
+            cpu_time=lambda: 0.0,
+            hz=100.0,
+        )
         p.ncpu = p.limit = 4
         for _ in range(3):
             p.adapt(env)
@@ -143,7 +166,11 @@ def test_explicit_settings_win(monkeypatch):
     assert (p.source, fake.n) == ("auto", 1)
     torch.set_num_threads(3)  # ... until the user sets a count: theirs wins from then on
     fake.calls.clear()
-    assert [p.adapt({}) for _ in range(3)] == [3, 3, 3] and fake.calls == [] and p.source == "torch.set_num_threads"
+    assert (
+        [p.adapt({}) for _ in range(3)] == [3, 3, 3]
+        and fake.calls == []
+        and p.source == "torch.set_num_threads"
+    )
     p.fix(2, "--threads/AONET_THREADS")
     assert fake.n == 2 and p.adapt({}) == 2
 
@@ -169,7 +196,9 @@ class _Items(torch.utils.data.Dataset):
 
 
 def test_dataloader_workers_get_one_thread():
-    loader = torch.utils.data.DataLoader(_Items(), batch_size=None, num_workers=1, worker_init_fn=threads.worker_init)
+    loader = torch.utils.data.DataLoader(
+        _Items(), batch_size=None, num_workers=1, worker_init_fn=threads.worker_init
+    )
     assert [tuple(x) for x in loader] == [(1, "dataloader worker")] * 2
 
 
@@ -215,7 +244,9 @@ def test_meta_device_load_equals_normal_build(tmp_path):
     a, b = model.state_dict(), loaded.state_dict()
     assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a)
     assert not any(t.is_meta for t in [*loaded.parameters(), *loaded.buffers()])
-    assert torch.equal(loaded.encoder.mean, model.encoder.mean) and torch.equal(loaded.encoder.std, model.encoder.std)
+    assert torch.equal(loaded.encoder.mean, model.encoder.mean) and torch.equal(
+        loaded.encoder.std, model.encoder.std
+    )
     images, points = torch.rand(2, 3, 64, 64), torch.rand(2, 100, 3) - 0.5
     with torch.no_grad():
         assert torch.equal(loaded(points, images), model(points, images))

@@ -62,10 +62,16 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
 def test_loss_is_sum_over_points_mean_over_batch():
     logits = torch.tensor([[0.0, 2.0, -1.0], [1.0, 1.0, 1.0]])
     occ = torch.tensor([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]])
-    naive = sum(
-        sum(-(o * torch.log(torch.sigmoid(x)) + (1 - o) * torch.log(1 - torch.sigmoid(x))) for x, o in zip(lr, orow, strict=True))
-        for lr, orow in zip(logits, occ, strict=True)
-    ) / 2
+    naive = (
+        sum(
+            sum(
+                -(o * torch.log(torch.sigmoid(x)) + (1 - o) * torch.log(1 - torch.sigmoid(x)))
+                for x, o in zip(lr, orow, strict=True)
+            )
+            for lr, orow in zip(logits, occ, strict=True)
+        )
+        / 2
+    )
     assert torch.allclose(occupancy_loss(logits, occ), naive, atol=1e-6)
 
 
@@ -104,7 +110,9 @@ def test_loss_falls_val_iou_rises_and_best_checkpoint_is_best(tiny_data, tmp_pat
     from aonet.data import ShapeNetDataset
     from aonet.models import build_model
 
-    val_ds = ShapeNetDataset(tiny_data, "train", img_size=64, n_points=512, random_view=False, with_points_iou=True)
+    val_ds = ShapeNetDataset(
+        tiny_data, "train", img_size=64, n_points=512, random_view=False, with_points_iou=True
+    )
     items = torch.utils.data.DataLoader(ValItems(val_ds, cfg.train.val_points, 0), batch_size=8)
     torch.manual_seed(0)
     untrained = validate(build_model(cfg.model), items)
@@ -159,11 +167,28 @@ def _assert_same_run(resumed: Path, straight: Path) -> None:
 
 def test_sigkill_and_resume_ends_bit_identical(tiny_data, tmp_path, straight_run):
     steps = KILL_STEPS
-    args = ["--preset", "tiny", "--data", str(tiny_data), "--max-steps", str(steps), "--threads", "1",
-            "--no-progress", "--set", "train.checkpoint_every=20", "train.validate_every=40"]
+    args = [
+        "--preset",
+        "tiny",
+        "--data",
+        str(tiny_data),
+        "--max-steps",
+        str(steps),
+        "--threads",
+        "1",
+        "--no-progress",
+        "--set",
+        "train.checkpoint_every=20",
+        "train.validate_every=40",
+    ]
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "aonet", "train", "--out", str(killed), *args], cwd=REPO,
-                            env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aonet", "train", "--out", str(killed), *args],
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     deadline = time.monotonic() + 120
     try:
         while time.monotonic() < deadline:
@@ -179,9 +204,27 @@ def test_sigkill_and_resume_ends_bit_identical(tiny_data, tmp_path, straight_run
     at_kill = load_checkpoint(killed / LATEST).train_state["step"]
     assert 40 <= at_kill < steps
 
-    resumed = subprocess.run([sys.executable, "-m", "aonet", "train", "--out", str(killed), "--resume",
-                              "--max-steps", str(steps), "--threads", "1", "--no-progress"],
-                             cwd=REPO, env=_env(), capture_output=True, text=True, timeout=180)
+    resumed = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "aonet",
+            "train",
+            "--out",
+            str(killed),
+            "--resume",
+            "--max-steps",
+            str(steps),
+            "--threads",
+            "1",
+            "--no-progress",
+        ],
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert resumed.returncode == 0, resumed.stderr
     assert f"resuming at step {at_kill}" in resumed.stderr
     _assert_same_run(killed, straight_run)
@@ -203,8 +246,14 @@ def _logged_step(run: Path) -> int:
 
 def _signal_midway(argv: list[str], run: Path, after_step: int, sig: signal.Signals) -> tuple[int, str]:
     """Start `aonet train ARGV`, send `sig` once log.jsonl shows step `after_step`; (exit code, stderr)."""
-    proc = subprocess.Popen([sys.executable, "-m", "aonet", "train", *argv], cwd=REPO, env=_env(),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "aonet", "train", *argv],
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 120
     try:
         while _logged_step(run) < after_step and time.monotonic() < deadline:
@@ -228,8 +277,22 @@ def test_sigterm_and_sigusr1_save_latest_exit_with_their_codes_and_resume_bit_id
     bit-identical to the uninterrupted run."""
     run = tmp_path / "signalled"
     resume = ["--out", str(run), "--resume", "--threads", "1", "--no-progress"]
-    first = ["--out", str(run), "--preset", "tiny", "--data", str(tiny_data), "--max-steps", str(KILL_STEPS),
-             "--threads", "1", "--no-progress", "--set", "train.checkpoint_every=1000", "train.validate_every=40"]
+    first = [
+        "--out",
+        str(run),
+        "--preset",
+        "tiny",
+        "--data",
+        str(tiny_data),
+        "--max-steps",
+        str(KILL_STEPS),
+        "--threads",
+        "1",
+        "--no-progress",
+        "--set",
+        "train.checkpoint_every=1000",
+        "train.validate_every=40",
+    ]
     saved = 0
     for argv, sig, code in ((first, signal.SIGTERM, EXIT_SIGTERM), (resume, signal.SIGUSR1, EXIT_REQUEUE)):
         rc, stderr = _signal_midway(argv, run, saved + 30, sig)
@@ -242,8 +305,14 @@ def test_sigterm_and_sigusr1_save_latest_exit_with_their_codes_and_resume_bit_id
             assert f"resuming at step {saved}" in stderr
         saved = at_signal
 
-    resumed = subprocess.run([sys.executable, "-m", "aonet", "train", *resume], cwd=REPO, env=_env(),
-                             capture_output=True, text=True, timeout=180)
+    resumed = subprocess.run(
+        [sys.executable, "-m", "aonet", "train", *resume],
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert resumed.returncode == 0, resumed.stderr
     assert f"resuming at step {saved}" in resumed.stderr
     _assert_same_run(run, straight_run)
@@ -276,12 +345,41 @@ def test_ddp_two_gloo_processes_follow_the_single_process_curve(tiny_data, tmp_p
     DDP step computes the same function as a single-process step, so the curves agree up to float summation
     order. (With --no-sync-bn each rank normalises its own 4 shapes: a different, equally valid, objective.)"""
     steps = 12
-    common = ["--preset", "tiny", "--data", str(tiny_data), "--max-steps", str(steps), "--threads", "1",
-              "--no-progress", "--set", "train.log_every=1", "train.validate_every=6", "train.checkpoint_every=6"]
+    common = [
+        "--preset",
+        "tiny",
+        "--data",
+        str(tiny_data),
+        "--max-steps",
+        str(steps),
+        "--threads",
+        "1",
+        "--no-progress",
+        "--set",
+        "train.log_every=1",
+        "train.validate_every=6",
+        "train.checkpoint_every=6",
+    ]
     ddp = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "aonet",
-         "train", "--out", str(tmp_path / "ddp"), *common],
-        cwd=REPO, env=_env(), capture_output=True, text=True, timeout=240,
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "aonet",
+            "train",
+            "--out",
+            str(tmp_path / "ddp"),
+            *common,
+        ],
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
     assert ddp.returncode == 0, ddp.stderr[-3000:]
     assert "2 process(es)" in ddp.stderr
@@ -340,11 +438,39 @@ def test_ddp_sigterm_to_one_rank_stops_every_rank_at_the_same_step(tiny_data, tm
     and saves latest there, so the checkpoint matches the step that rank 1 reports."""
     run = tmp_path / "ddp"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "aonet",
-         "train", "--out", str(run), "--preset", "tiny", "--data", str(tiny_data), "--max-steps", "400",
-         "--threads", "1", "--no-progress", "--set", "train.log_every=1", "train.checkpoint_every=1000",
-         "train.validate_every=1000"],
-        cwd=REPO, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "aonet",
+            "train",
+            "--out",
+            str(run),
+            "--preset",
+            "tiny",
+            "--data",
+            str(tiny_data),
+            "--max-steps",
+            "400",
+            "--threads",
+            "1",
+            "--no-progress",
+            "--set",
+            "train.log_every=1",
+            "train.checkpoint_every=1000",
+            "train.validate_every=1000",
+        ],
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     deadline = time.monotonic() + 120
     try:
         while _logged_step(run) < 5 and time.monotonic() < deadline:
@@ -390,8 +516,11 @@ def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_good_checkpoint(
 
     cfg = tiny_cfg(tiny_data, max_steps=100, checkpoint_every=10, validate_every=10)
     ds = _PoisonedAfter(ShapeNetDataset(tiny_data, "train", img_size=64, n_points=512), n=8 * 25)
-    with pytest.raises(TrainingDiverged, match=r"loss became nan at step 26 because the training data is not finite: "
-                       r"NaN or inf in item \d+ \(points\).*latest.safetensors \(step 20\)"):
+    with pytest.raises(
+        TrainingDiverged,
+        match=r"loss became nan at step 26 because the training data is not finite: "
+        r"NaN or inf in item \d+ \(points\).*latest.safetensors \(step 20\)",
+    ):
         train(cfg, tmp_path / "run", train_dataset=ds, progress=False)
     ckpt = load_checkpoint(tmp_path / "run" / LATEST)
     assert ckpt.train_state["step"] == 20
@@ -422,10 +551,27 @@ def test_bad_config_is_rejected(tiny_data, tmp_path, override, message):
 def test_cli_reports_errors_without_traceback(tiny_data, tmp_path):
     from aonet.cli import main
 
-    assert main(["train", "--preset", "tiny", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")]) == 2
+    assert (
+        main(["train", "--preset", "tiny", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r")])
+        == 2
+    )
     assert main(["train", "--preset", "nosuch", "--out", str(tmp_path / "r")]) == 2
-    assert main(["train", "--preset", "tiny", "--data", str(tiny_data), "--out", str(tmp_path / "r"),
-                 "--set", "train.amp=fp8"]) == 2
+    assert (
+        main(
+            [
+                "train",
+                "--preset",
+                "tiny",
+                "--data",
+                str(tiny_data),
+                "--out",
+                str(tmp_path / "r"),
+                "--set",
+                "train.amp=fp8",
+            ]
+        )
+        == 2
+    )
 
 
 def test_bf16_autocast_channels_last_trains(tiny_data, tmp_path):
@@ -489,14 +635,25 @@ def test_lr_schedule_at_given_steps():
     assert [lr_factor(step, s) for s in range(8)] == [1, 1, 1, 0.5, 0.5, 0.5, 0.25, 0.25]
 
 
-def test_schedule_and_clipping_are_recorded_resume_bit_exactly_and_clipping_changes_the_run(tiny_data, tmp_path):
+def test_schedule_and_clipping_are_recorded_resume_bit_exactly_and_clipping_changes_the_run(
+    tiny_data, tmp_path
+):
     """Cosine warmup + gradient clipping: 3 steps then --resume to 6 equals 6 steps straight (the LR is a function
     of the step); the logged LR follows lr_factor; clipping keeps the run finite and changes it; the run options
     are recorded in train_config.json, and a resume may change TensorBoard but not the memory format."""
     from aonet.training import lr_factor
 
-    opts = dict(max_steps=6, log_every=1, validate_every=6, checkpoint_every=3, lr_schedule="cosine",
-                lr_warmup_steps=2, lr_decay_steps=4, grad_clip=0.05, keep_freed_memory=False)
+    opts = dict(
+        max_steps=6,
+        log_every=1,
+        validate_every=6,
+        checkpoint_every=3,
+        lr_schedule="cosine",
+        lr_warmup_steps=2,
+        lr_decay_steps=4,
+        grad_clip=0.05,
+        keep_freed_memory=False,
+    )
     cfg = tiny_cfg(tiny_data, **opts)
     straight = train(cfg, tmp_path / "straight", progress=False)
     resumed = train(cfg, tmp_path / "resumed", max_steps=3, progress=False)
@@ -507,23 +664,45 @@ def test_schedule_and_clipping_are_recorded_resume_bit_exactly_and_clipping_chan
     assert lrs == pytest.approx([cfg.train.lr * lr_factor(cfg.train, s) for s in range(6)], rel=1e-12)
     assert lrs[0] == pytest.approx(cfg.train.lr / 2) and lrs[-1] < lrs[2]
 
-    unclipped = _weights(train(tiny_cfg(tiny_data, **{**opts, "grad_clip": 0.0}), tmp_path / "free", progress=False)
-                         / LATEST)
+    unclipped = _weights(
+        train(tiny_cfg(tiny_data, **{**opts, "grad_clip": 0.0}), tmp_path / "free", progress=False) / LATEST
+    )
     assert all(torch.isfinite(v).all() for v in a.values() if v.is_floating_point())
     assert any(not torch.equal(a[k], unclipped[k]) for k in a if a[k].is_floating_point())
     assert all(math.isfinite(e["loss"]) for e in read_log(straight, "train"))
 
     recorded = json.loads((straight / "train_config.json").read_text())["train"]
-    assert {k: recorded[k] for k in ("lr_schedule", "grad_clip", "channels_last", "sync_bn", "tensorboard",
-                                     "n_render", "keep_freed_memory")} == {
-        "lr_schedule": "cosine", "grad_clip": 0.05, "channels_last": False, "sync_bn": True, "tensorboard": False,
-        "n_render": 4, "keep_freed_memory": False}
+    assert {
+        k: recorded[k]
+        for k in (
+            "lr_schedule",
+            "grad_clip",
+            "channels_last",
+            "sync_bn",
+            "tensorboard",
+            "n_render",
+            "keep_freed_memory",
+        )
+    } == {
+        "lr_schedule": "cosine",
+        "grad_clip": 0.05,
+        "channels_last": False,
+        "sync_bn": True,
+        "tensorboard": False,
+        "n_render": 4,
+        "keep_freed_memory": False,
+    }
     assert json.loads((straight / "summary.json").read_text())["allocator_tuned"] is False
     with pytest.raises(AonetError, match="train.channels_last: run has False, requested True"):
         train(tiny_cfg(tiny_data, **{**opts, "channels_last": True}), straight, resume=True, progress=False)
     with pytest.raises(AonetError, match="train.grad_clip: run has 0.05, requested 0.1"):
         train(tiny_cfg(tiny_data, **{**opts, "grad_clip": 0.1}), straight, resume=True, progress=False)
-    train(tiny_cfg(tiny_data, **{**opts, "tensorboard": True, "max_steps": 7}), straight, resume=True, progress=False)
+    train(
+        tiny_cfg(tiny_data, **{**opts, "tensorboard": True, "max_steps": 7}),
+        straight,
+        resume=True,
+        progress=False,
+    )
     assert load_checkpoint(straight / LATEST).train_state["step"] == 7
 
 
@@ -561,8 +740,13 @@ def test_validation_iou_follows_metrics_iou_on_both_empty_and_normal_shapes():
     n = gt.shape[1]
     points = torch.zeros(3, n, 3)
     points[:, :, 0] = torch.arange(n)
-    batch = {"image": torch.zeros(3, 3, 4, 4), "points": points, "occupancies": torch.zeros(3, n),
-             "points_iou": points, "occupancies_iou": gt}
+    batch = {
+        "image": torch.zeros(3, 3, 4, 4),
+        "points": points,
+        "occupancies": torch.zeros(3, n),
+        "points_iou": points,
+        "occupancies_iou": gt,
+    }
     sums = validate(_FixedField(logits), [batch], threshold=tau, chunk_points=6)  # 6 // 3 = 2 points per call
     reference = [iou((p >= tau).numpy(), g.numpy()) for p, g in zip(prob, gt, strict=True)]
     assert np.isnan(reference[0]) and reference[1:] == [0.5, 1.0]
@@ -593,7 +777,9 @@ def test_a_run_whose_validation_iou_is_always_undefined_keeps_its_final_weights(
     final weights instead of being missing."""
     from aonet.data import ShapeNetDataset
 
-    val = _EmptyGroundTruth(ShapeNetDataset(tiny_data, "val", img_size=64, n_points=512, with_points_iou=True))
+    val = _EmptyGroundTruth(
+        ShapeNetDataset(tiny_data, "val", img_size=64, n_points=512, with_points_iou=True)
+    )
     cfg = tiny_cfg(tiny_data, max_steps=2, validate_every=1, threshold=0.999999)
     run = train(cfg, tmp_path / "run", val_dataset=val, progress=False)
     vals = read_log(run, "val")

@@ -17,8 +17,13 @@ def tiny_data(tmp_path_factory) -> Path:
     from aonet.data import BuildSettings, build_synthetic
 
     root = tmp_path_factory.mktemp("variant_data")
-    build_synthetic(root, ["chair"], 5, BuildSettings(n_views=1, img_size=32, n_points=2000, n_surface=1000),
-                    progress=False)
+    build_synthetic(
+        root,
+        ["chair"],
+        5,
+        BuildSettings(n_views=1, img_size=32, n_points=2000, n_surface=1000),
+        progress=False,
+    )
     return root
 
 

@@ -29,9 +29,12 @@ def build_parser() -> argparse.ArgumentParser:
         if hasattr(module, "register"):
             module.register(subparsers)
     for command in subparsers.choices.values():  # options every command takes
-        command.add_argument("--threads", type=positive_int,
-                             help="torch CPU threads per process (default: adapted to the cores other processes "
-                                  "leave free; see aonet.threads)")
+        command.add_argument(
+            "--threads",
+            type=positive_int,
+            help="torch CPU threads per process (default: adapted to the cores other processes "
+            "leave free; see aonet.threads)",
+        )
     return parser
 
 

@@ -34,16 +34,24 @@ def int_range(lo: int | None = None, hi: int | None = None, why: str = "") -> Ca
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
         if (lo is not None and value < lo) or (hi is not None and value > hi):
-            raise argparse.ArgumentTypeError(f"must be an integer {_bounds(lo, hi, False, False)}, got {value}"
-                                             + (f" ({why})" if why else ""))
+            raise argparse.ArgumentTypeError(
+                f"must be an integer {_bounds(lo, hi, False, False)}, got {value}"
+                + (f" ({why})" if why else "")
+            )
         return value
 
     parse.__name__ = "integer"
     return parse
 
 
-def float_range(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False, hi_open: bool = False,
-                why: str = "") -> Callable[[str], float]:
+def float_range(
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    why: str = "",
+) -> Callable[[str], float]:
     """An argparse type: a finite float in the interval from lo to hi (open ends where lo_open / hi_open)."""
 
     def parse(text: str) -> float:
@@ -55,8 +63,10 @@ def float_range(lo: float | None = None, hi: float | None = None, *, lo_open: bo
         bad |= lo is not None and (value <= lo if lo_open else value < lo)
         bad |= hi is not None and (value >= hi if hi_open else value > hi)
         if bad:
-            raise argparse.ArgumentTypeError(f"must be a number {_bounds(lo, hi, lo_open, hi_open)}, got {text}"
-                                             + (f" ({why})" if why else ""))
+            raise argparse.ArgumentTypeError(
+                f"must be a number {_bounds(lo, hi, lo_open, hi_open)}, got {text}"
+                + (f" ({why})" if why else "")
+            )
         return value
 
     parse.__name__ = "number"
@@ -75,8 +85,9 @@ port = int_range(1, 65535, why="a TCP port")
 """A TCP port, 1..65535 (0 would let the system pick one the user cannot know in advance)."""
 
 
-def comma_list(item: Callable[[str], T] | None = None, *, count: int | None = None,
-               what: str = "names") -> Callable[[str], list[T]]:
+def comma_list(
+    item: Callable[[str], T] | None = None, *, count: int | None = None, what: str = "names"
+) -> Callable[[str], list[T]]:
     """An argparse type: a comma-separated list, the one way every command reads one.
 
     Args:
@@ -93,8 +104,10 @@ def comma_list(item: Callable[[str], T] | None = None, *, count: int | None = No
         if item is None:
             parts = [part for part in parts if part]
         if not parts or parts == [""]:
-            raise argparse.ArgumentTypeError(f"expected a comma-separated list of {what}, got {text!r} (leave the "
-                                             "option out for the default)")
+            raise argparse.ArgumentTypeError(
+                f"expected a comma-separated list of {what}, got {text!r} (leave the "
+                "option out for the default)"
+            )
         if count is not None and len(parts) != count:
             raise argparse.ArgumentTypeError(f"expected {count} comma-separated {what}, got {text!r}")
         if item is None:
@@ -102,7 +115,9 @@ def comma_list(item: Callable[[str], T] | None = None, *, count: int | None = No
         try:
             return [item(part) for part in parts]
         except argparse.ArgumentTypeError as exc:
-            raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}: {exc}") from None
+            raise argparse.ArgumentTypeError(
+                f"expected comma-separated {what}, got {text!r}: {exc}"
+            ) from None
 
     parse.__name__ = "list"
     return parse
@@ -117,10 +132,16 @@ MAX_CELLS = 1024
 keeps a float32 value, an "evaluated" flag and a side flag for each of the (R+1)^3 lattice points, ~6.5 GB at
 R = 1024; every further upsampling step multiplies that by 8 (9 steps from 32 would be 16385^3, ~26 TB)."""
 
-upsampling_steps = int_range(0, 5, why=f"resolution0 * 2**steps cells per axis, at most {MAX_CELLS}: 32 * 2**5 = "
-                                       "1024 already needs a 1025^3 lattice of ~6.5 GB, and each step is 8x that")
+upsampling_steps = int_range(
+    0,
+    5,
+    why=f"resolution0 * 2**steps cells per axis, at most {MAX_CELLS}: 32 * 2**5 = "
+    "1024 already needs a 1025^3 lattice of ~6.5 GB, and each step is 8x that",
+)
 """MISE subdivision levels, 0..5."""
-resolution0 = int_range(1, MAX_CELLS, why=f"coarse MISE cells per axis; resolution0 * 2**steps <= {MAX_CELLS}")
+resolution0 = int_range(
+    1, MAX_CELLS, why=f"coarse MISE cells per axis; resolution0 * 2**steps <= {MAX_CELLS}"
+)
 dense_cells = int_range(1, MAX_CELLS, why=f"a (N+1)^3 float32 grid: {MAX_CELLS} is ~4.3 GB")
 
 
@@ -134,9 +155,11 @@ def check_lattice(resolution0: int, upsampling_steps: int) -> None:
 
     cells = resolution0 << upsampling_steps
     if cells > MAX_CELLS:
-        raise AonetError(f"--resolution0 {resolution0} with --upsampling-steps {upsampling_steps} gives {cells} cells "
-                         f"per axis, more than {MAX_CELLS} (a {cells + 1}^3 lattice of "
-                         f"~{6 * (cells + 1) ** 3 / 1e9:.0f} GB); lower one of them")
+        raise AonetError(
+            f"--resolution0 {resolution0} with --upsampling-steps {upsampling_steps} gives {cells} cells "
+            f"per axis, more than {MAX_CELLS} (a {cells + 1}^3 lattice of "
+            f"~{6 * (cells + 1) ** 3 / 1e9:.0f} GB); lower one of them"
+        )
 
 
 def foreground_ratio(text: str) -> float:
@@ -152,7 +175,9 @@ foreground_ratio.__name__ = "ratio"
 
 def int_list(count: int, lo: int | None = None) -> Callable[[str], list[int]]:
     """An argparse type: exactly `count` comma-separated integers, each >= lo (e.g. "2,2,2,2")."""
-    return comma_list(int_range(lo), count=count, what="integers" + (f" each >= {lo}" if lo is not None else ""))
+    return comma_list(
+        int_range(lo), count=count, what="integers" + (f" each >= {lo}" if lo is not None else "")
+    )
 
 
 # ------------------------------------------------------------------------------------------------ option groups
@@ -175,26 +200,57 @@ def add_extract(p: argparse.ArgumentParser, *, bf16: bool | None, refine: bool =
             mode: gradient refinement needs autograd).
     """
     g = p.add_argument_group("mesh extraction (MISE: ONet's multiresolution isosurface extraction)")
-    g.add_argument("--resolution0", type=resolution0, default=32, help="MISE coarse cells per axis (ONet: 32)")
-    g.add_argument("--upsampling-steps", type=upsampling_steps, default=2,
-                   help="MISE subdivision levels (ONet: 2, so 32 -> 128 cells)")
-    g.add_argument("--dense", type=dense_cells, help="evaluate a dense grid of this many cells instead of MISE")
-    g.add_argument("--threshold", type=probability, default=None,
-                   help="occupancy probability of the surface (default: the run's train.threshold, 0.2)")
-    g.add_argument("--simplify", type=positive_int,
-                   help="decimate meshes to about this many faces (off for reported numbers)")
+    g.add_argument(
+        "--resolution0", type=resolution0, default=32, help="MISE coarse cells per axis (ONet: 32)"
+    )
+    g.add_argument(
+        "--upsampling-steps",
+        type=upsampling_steps,
+        default=2,
+        help="MISE subdivision levels (ONet: 2, so 32 -> 128 cells)",
+    )
+    g.add_argument(
+        "--dense", type=dense_cells, help="evaluate a dense grid of this many cells instead of MISE"
+    )
+    g.add_argument(
+        "--threshold",
+        type=probability,
+        default=None,
+        help="occupancy probability of the surface (default: the run's train.threshold, 0.2)",
+    )
+    g.add_argument(
+        "--simplify",
+        type=positive_int,
+        help="decimate meshes to about this many faces (off for reported numbers)",
+    )
     if refine:
-        g.add_argument("--refine-steps", type=non_negative_int, default=0,
-                       help="ONet-style gradient refinement steps (default off)")
-    default = "fp32, so that scores do not depend on the hardware" if bf16 is False else \
-        "on where bf16 is fast: AMX CPUs, CUDA GPUs"
-    g.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=bf16,
-                   help=f"bfloat16 decoder matmuls, points near the surface re-checked in fp32; --no-bf16: plain fp32 "
-                        f"(default: {default})")
-    g.add_argument("--chunk", type=positive_int, help="points per decoder call (default: 4096 on CPU, 65536 on GPU)")
-    g.add_argument("--compile", action="store_true",
-                   help="torch.compile the decoder: faster after a slower first mesh (needs a C++ compiler; falls "
-                        "back to eager with a warning)")
+        g.add_argument(
+            "--refine-steps",
+            type=non_negative_int,
+            default=0,
+            help="ONet-style gradient refinement steps (default off)",
+        )
+    default = (
+        "fp32, so that scores do not depend on the hardware"
+        if bf16 is False
+        else "on where bf16 is fast: AMX CPUs, CUDA GPUs"
+    )
+    g.add_argument(
+        "--bf16",
+        action=argparse.BooleanOptionalAction,
+        default=bf16,
+        help=f"bfloat16 decoder matmuls, points near the surface re-checked in fp32; --no-bf16: plain fp32 "
+        f"(default: {default})",
+    )
+    g.add_argument(
+        "--chunk", type=positive_int, help="points per decoder call (default: 4096 on CPU, 65536 on GPU)"
+    )
+    g.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the decoder: faster after a slower first mesh (needs a C++ compiler; falls "
+        "back to eager with a warning)",
+    )
 
 
 def extract_options(args: argparse.Namespace) -> Any:
@@ -202,6 +258,14 @@ def extract_options(args: argparse.Namespace) -> Any:
     from aonet.extract import ExtractOptions
 
     check_lattice(args.resolution0, args.upsampling_steps)
-    return ExtractOptions(resolution0=args.resolution0, upsampling_steps=args.upsampling_steps, dense=args.dense,
-                          threshold=args.threshold, simplify=args.simplify, refine_steps=getattr(args, "refine_steps", 0),
-                          bf16=args.bf16, chunk=args.chunk, compile=args.compile)
+    return ExtractOptions(
+        resolution0=args.resolution0,
+        upsampling_steps=args.upsampling_steps,
+        dense=args.dense,
+        threshold=args.threshold,
+        simplify=args.simplify,
+        refine_steps=getattr(args, "refine_steps", 0),
+        bf16=args.bf16,
+        chunk=args.chunk,
+        compile=args.compile,
+    )

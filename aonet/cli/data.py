@@ -24,10 +24,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     src.add_argument("--synthetic", action="store_true", help="build the procedural 13-category set")
     p.add_argument("--out", required=True, metavar="ROOT", help="dataset root to write")
     p.add_argument(
-        "--categories", type=name_list, default=None, help="synthetic: comma-separated names or synset ids (default: all 13)"
+        "--categories",
+        type=name_list,
+        default=None,
+        help="synthetic: comma-separated names or synset ids (default: all 13)",
     )
     p.add_argument(
-        "--shapes-per-category", type=positive_int, default=50, metavar="N", help="synthetic: shapes per category"
+        "--shapes-per-category",
+        type=positive_int,
+        default=50,
+        metavar="N",
+        help="synthetic: shapes per category",
     )
     p.add_argument(
         "--category", default=None, help="meshes: category of loose mesh files / unlabelled list lines"
@@ -37,16 +44,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--views", type=non_negative_int, default=24, help="rendered views per shape (default 24)")
     p.add_argument("--img-size", type=positive_int, default=137, help="image size in pixels (default 137)")
-    p.add_argument("--points", type=positive_int, default=100_000, help="occupancy points per shape (default 100000)")
     p.add_argument(
-        "--surface-points", type=positive_int, default=100_000, help="surface samples per shape (default 100000)"
+        "--points", type=positive_int, default=100_000, help="occupancy points per shape (default 100000)"
     )
-    p.add_argument("--supersample", type=positive_int, default=2, help="rays per pixel along each axis (default 2)")
     p.add_argument(
-        "--seed", type=non_negative_int, default=0, help="seed of sampling, cameras, splits and synthetic shapes"
+        "--surface-points",
+        type=positive_int,
+        default=100_000,
+        help="surface samples per shape (default 100000)",
     )
-    p.add_argument("--split", type=comma_list(float_range(0.0), count=3, what="fractions"), default=(0.7, 0.1, 0.2),
-                   help="train,val,test fractions (default 0.7,0.1,0.2)")
+    p.add_argument(
+        "--supersample", type=positive_int, default=2, help="rays per pixel along each axis (default 2)"
+    )
+    p.add_argument(
+        "--seed",
+        type=non_negative_int,
+        default=0,
+        help="seed of sampling, cameras, splits and synthetic shapes",
+    )
+    p.add_argument(
+        "--split",
+        type=comma_list(float_range(0.0), count=3, what="fractions"),
+        default=(0.7, 0.1, 0.2),
+        help="train,val,test fractions (default 0.7,0.1,0.2)",
+    )
     p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
     p.add_argument("--shard", default="0/1", metavar="I/N", help="build only shard I of N (e.g. 0/4)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -57,10 +78,21 @@ def run_build_data(args: argparse.Namespace) -> int:
     from aonet.data.build import BuildSettings, build_dataset, build_synthetic, parse_shard
     from aonet.errors import EXIT_OK, EXIT_PARTIAL
 
-    settings = BuildSettings(n_points=args.points, n_surface=args.surface_points, n_views=args.views,
-                             img_size=args.img_size, supersample=args.supersample, seed=args.seed, up=args.up)
-    common = dict(workers=args.workers, shard=parse_shard(args.shard), splits=tuple(args.split),
-                  progress=not args.no_progress)
+    settings = BuildSettings(
+        n_points=args.points,
+        n_surface=args.surface_points,
+        n_views=args.views,
+        img_size=args.img_size,
+        supersample=args.supersample,
+        seed=args.seed,
+        up=args.up,
+    )
+    common = dict(
+        workers=args.workers,
+        shard=parse_shard(args.shard),
+        splits=tuple(args.split),
+        progress=not args.no_progress,
+    )
     if args.synthetic:
         summary = build_synthetic(args.out, args.categories, args.shapes_per_category, settings, **common)
     else:

@@ -8,12 +8,16 @@ from aonet.cli.args import add_device, add_extract, extract_options, name_list, 
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("generate", help="reconstruct every shape of a split: GEN/meshes/<synset>/<model>.off")
+    p = subparsers.add_parser(
+        "generate", help="reconstruct every shape of a split: GEN/meshes/<synset>/<model>.off"
+    )
     p.add_argument("--run", required=True, help="trained run folder (model.safetensors + config.json)")
     p.add_argument("--data", required=True, help="dataset root in ONet's layout")
     p.add_argument("--split", default="test", help="split list to reconstruct (default: test)")
     p.add_argument("--out", required=True, help="output folder GEN")
-    p.add_argument("--categories", type=name_list, help="comma-separated names or synsets (default: all in the dataset)")
+    p.add_argument(
+        "--categories", type=name_list, help="comma-separated names or synsets (default: all in the dataset)"
+    )
     add_device(p)
     add_extract(p, bf16=False)
     p.add_argument("--limit", type=positive_int, help="only the first N shapes of each category")
@@ -37,19 +41,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="dataset root in ONet's layout")
     p.add_argument("--split", default="test", help="split list to score (default: test)")
     p.add_argument("--out", required=True, help="output folder EVAL")
-    p.add_argument("--categories", type=name_list, help="comma-separated names or synsets (default: all in the dataset)")
-    p.add_argument("--n-samples", type=int, default=100_000, help="points sampled per predicted mesh (ONet: 100k)")
-    p.add_argument("--fscore-threshold", type=float, default=0.01,
-                   help="F-score distance (default 0.01 = 1%% of the unit cube side)")
-    p.add_argument("--bootstrap", type=non_negative_int, default=1000, help="bootstrap resamples for the 95%% intervals")
+    p.add_argument(
+        "--categories", type=name_list, help="comma-separated names or synsets (default: all in the dataset)"
+    )
+    p.add_argument(
+        "--n-samples", type=int, default=100_000, help="points sampled per predicted mesh (ONet: 100k)"
+    )
+    p.add_argument(
+        "--fscore-threshold",
+        type=float,
+        default=0.01,
+        help="F-score distance (default 0.01 = 1%% of the unit cube side)",
+    )
+    p.add_argument(
+        "--bootstrap", type=non_negative_int, default=1000, help="bootstrap resamples for the 95%% intervals"
+    )
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--limit", type=positive_int, help="only the first N shapes of each category")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--overwrite", action="store_true",
-                   help="score every shape again, discarding the rows already in OUT (default: resume)")
-    p.add_argument("--skip-bad-gt", action="store_true",
-                   help="skip shapes whose ground truth is missing, corrupt or non-finite (listed in summary.json, in "
-                        "no mean) instead of stopping with an error")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="score every shape again, discarding the rows already in OUT (default: resume)",
+    )
+    p.add_argument(
+        "--skip-bad-gt",
+        action="store_true",
+        help="skip shapes whose ground truth is missing, corrupt or non-finite (listed in summary.json, in "
+        "no mean) instead of stopping with an error",
+    )
     p.set_defaults(func=run_eval)
 
 

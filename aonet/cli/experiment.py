@@ -14,10 +14,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", required=True, help="dataset root (train/val/test lists)")
     p.add_argument("--out", required=True, help="experiment folder (resumable)")
-    p.add_argument("--categories", type=name_list, help="comma-separated names or synsets (default: all in the dataset)")
-    p.add_argument("--variants", type=name_list, default=["none", "attn12", "attn34"],
-                   help="variants the ensemble chooses from (default: none,attn12,attn34)")
-    p.add_argument("--extra-variants", type=name_list, default=[], help="per-category ablations, e.g. attn1234,adain")
+    p.add_argument(
+        "--categories", type=name_list, help="comma-separated names or synsets (default: all in the dataset)"
+    )
+    p.add_argument(
+        "--variants",
+        type=name_list,
+        default=["none", "attn12", "attn34"],
+        help="variants the ensemble chooses from (default: none,attn12,attn34)",
+    )
+    p.add_argument(
+        "--extra-variants", type=name_list, default=[], help="per-category ablations, e.g. attn1234,adain"
+    )
     p.add_argument("--all-class", action="store_true", help="also one all-class model per variant")
     p.add_argument("--preset", default="onet", help="training preset: onet, paper, tiny, ...")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides for every run")
@@ -29,15 +37,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_experiment_cmd)
 
     p = subparsers.add_parser(
-        "quickstart", help="build a small synthetic set, train two small models, reconstruct, evaluate, report"
+        "quickstart",
+        help="build a small synthetic set, train two small models, reconstruct, evaluate, report",
     )
     p.add_argument("--out", default="quickstart", help="output folder (default: ./quickstart)")
     p.add_argument("--fast", action="store_true", help="a seconds-long smoke run (meaningless numbers)")
-    p.add_argument("--steps", type=positive_int,
-                   help="training steps per model (default: QuickstartSettings.max_steps)")
-    p.add_argument("--train-seconds", type=float_range(0.0),
-                   help="safety time limit per model in seconds, 0 = none (default 1800); a model it stops trains "
-                        "fewer steps and the log and report say its result is degraded")
+    p.add_argument(
+        "--steps", type=positive_int, help="training steps per model (default: QuickstartSettings.max_steps)"
+    )
+    p.add_argument(
+        "--train-seconds",
+        type=float_range(0.0),
+        help="safety time limit per model in seconds, 0 = none (default 1800); a model it stops trains "
+        "fewer steps and the log and report say its result is degraded",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run_quickstart_cmd)
 
@@ -46,9 +59,19 @@ def run_experiment_cmd(args: argparse.Namespace) -> int:
     from aonet.experiment import run_experiment
 
     result = run_experiment(
-        args.data, args.out, categories=args.categories, variants=args.variants, extra_variants=args.extra_variants,
-        all_class=args.all_class, preset=args.preset, overrides=args.set, max_steps=args.max_steps, limit=args.limit,
-        router=args.router, generate_options=extract_options(args), progress=not args.no_progress,
+        args.data,
+        args.out,
+        categories=args.categories,
+        variants=args.variants,
+        extra_variants=args.extra_variants,
+        all_class=args.all_class,
+        preset=args.preset,
+        overrides=args.set,
+        max_steps=args.max_steps,
+        limit=args.limit,
+        router=args.router,
+        generate_options=extract_options(args),
+        progress=not args.no_progress,
     )
     print(f"selected variants: {result['selected']}")
     print(f"tables: {', '.join(t['md'] for t in result['tables'].values())}")

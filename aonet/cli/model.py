@@ -8,9 +8,13 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("info", help="print a preset's architecture with parameter counts")
-    p.add_argument("--preset", default="onet", help="preset name(s) joined by '+', e.g. onet, attn12, tiny+attn34")
+    p.add_argument(
+        "--preset", default="onet", help="preset name(s) joined by '+', e.g. onet, attn12, tiny+attn34"
+    )
     p.add_argument("--run", help="describe a saved run directory instead of a preset")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. model.c_dim=128")
+    p.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, e.g. model.c_dim=128"
+    )
     p.add_argument("--modules", action="store_true", help="also print the full module tree")
     p.set_defaults(func=run_info)
 
@@ -69,8 +73,12 @@ def run_export(args: argparse.Namespace) -> int:
     from aonet.convert import export_onet
 
     info = export_onet(args.run, args.out)
-    hidden = "" if info["hidden_size"] == 256 else f", model.decoder_kwargs.hidden_size: {info['hidden_size']}"
-    print(f"exported {args.run} -> {args.out} ({info['tensors']} tensors, {info['parameters']:,} parameters); "
-          f"ONet config: method onet, model.encoder resnet18, model.decoder cbatchnorm, "
-          f"model.c_dim {info['c_dim']}, model.z_dim 0{hidden}, data.img_size {info['img_size']}")
+    hidden = (
+        "" if info["hidden_size"] == 256 else f", model.decoder_kwargs.hidden_size: {info['hidden_size']}"
+    )
+    print(
+        f"exported {args.run} -> {args.out} ({info['tensors']} tensors, {info['parameters']:,} parameters); "
+        f"ONet config: method onet, model.encoder resnet18, model.decoder cbatchnorm, "
+        f"model.c_dim {info['c_dim']}, model.z_dim 0{hidden}, data.img_size {info['img_size']}"
+    )
     return 0

@@ -1,4 +1,6 @@
-"""Mesh folder -> ONet's preprocessed ShapeNet layout, pip-only (the layout is ONet's released data: im2mesh `data/core.py`, `data/fields.py`).
+"""Mesh folder -> ONet's preprocessed ShapeNet layout, pip-only.
+
+The layout is ONet's released data (read by im2mesh `data/core.py` and `data/fields.py`).
 
 Per shape: normalise (bbox centre to the origin, longest extent to 1), write ``model.off``; ``points.npz``
 (uniform points in [-0.55, 0.55]^3 labelled by a fast-winding-number inside test, which is right for open and
@@ -250,7 +252,9 @@ def _not_a_mesh(path: Path) -> str:
     return f"not a mesh file ({', '.join(MESH_EXTENSIONS)})"
 
 
-def _collect_folder(source: Path, category: str | None, skip: list[tuple[str, str]]) -> list[tuple[str, str, Path]]:
+def _collect_folder(
+    source: Path, category: str | None, skip: list[tuple[str, str]]
+) -> list[tuple[str, str, Path]]:
     """`collect_meshes` for a folder: loose mesh files go to `category` (default: the folder's name), each
     subfolder is a category (`_collect_category`); other entries are appended to `skip`."""
     entries: list[tuple[str, str, Path]] = []
@@ -335,7 +339,11 @@ def collect_meshes(
     skip = ignored if ignored is not None else []
     entries = _collect_folder(source, category, skip) if source.is_dir() else _collect_list(source, category)
     if not entries:
-        extra = f"; ignored {', '.join(f'{p} ({why})' for p, why in skip[:3])}" if source.is_dir() and skip else ""
+        extra = (
+            f"; ignored {', '.join(f'{p} ({why})' for p, why in skip[:3])}"
+            if source.is_dir() and skip
+            else ""
+        )
         raise AonetError(f"{source}: no mesh files ({', '.join(MESH_EXTENSIONS)}) found{extra}")
     _check_unique(entries)
     return entries
@@ -395,7 +403,9 @@ def _write_splits(out: Path, jobs: Sequence[_Job], seed: int, fractions: Sequenc
         folder.mkdir(parents=True, exist_ok=True)
         for split, ids in split_models(models, seed, fractions).items():
             done = [m for m in ids if (folder / m).is_dir()]
-            atomic_write_text(folder / f"{split}.lst", format_split_list(done))  # ONet-parsable: no final newline
+            atomic_write_text(
+                folder / f"{split}.lst", format_split_list(done)
+            )  # ONet-parsable: no final newline
 
 
 def parse_shard(text: str) -> tuple[int, int]:

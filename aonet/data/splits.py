@@ -24,7 +24,9 @@ def format_split_list(model_ids: Iterable[str]) -> str:
     ids = [str(m) for m in model_ids]
     bad = [m for m in ids if len(m.splitlines()) != 1 or m.strip() != m]
     if bad:
-        raise AonetError(f"split list: model id {bad[0]!r} is empty, spans lines or has surrounding whitespace")
+        raise AonetError(
+            f"split list: model id {bad[0]!r} is empty, spans lines or has surrounding whitespace"
+        )
     return "\n".join(ids)
 
 

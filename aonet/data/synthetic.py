@@ -459,7 +459,14 @@ def _airplane(p: _Parts) -> None:
 
 
 def _wings(
-    p: _Parts, z_root: float, y: float, half_span: float, c_root: float, c_tip: float, sweep: float, dihedral: float
+    p: _Parts,
+    z_root: float,
+    y: float,
+    half_span: float,
+    c_root: float,
+    c_tip: float,
+    sweep: float,
+    dihedral: float,
 ) -> None:
     """A left and a right wing (or stabiliser): flat tapered hulls from the centre line (chord c_root at z_root,
     height y) to the tip (chord c_tip, `sweep` further back, raised by dihedral x half_span)."""
@@ -506,7 +513,14 @@ def _engine_pod(p: _Parts, x: float, y: float, z: float, radius: float) -> None:
 
 
 def _airplane_engines(
-    p: _Parts, r: float, length: float, span: float, wing_y: float, wing_z: float, sweep: float, dihedral: float
+    p: _Parts,
+    r: float,
+    length: float,
+    span: float,
+    wing_y: float,
+    wing_z: float,
+    sweep: float,
+    dihedral: float,
 ) -> None:
     """A nose propeller, two engines beside the tail, or two or four under the wings."""
     rng = p.rng
@@ -585,7 +599,9 @@ def _pickup_bed(p: _Parts, length: float, width: float, y1: float, cabin_back: f
     p.box([width, bed_h, wall], [0, y1 + bed_h / 2, z1 + wall / 2])
 
 
-def _car_cabin(p: _Parts, kind: str, length: float, width: float, y1: float) -> tuple[float, float, float, float]:
+def _car_cabin(
+    p: _Parts, kind: str, length: float, width: float, y1: float
+) -> tuple[float, float, float, float]:
     """The cabin (greenhouse) on a body whose top is at y=y1: a trapezoid in the side view extruded across the
     width. Returns its (front z, back z, width, height)."""
     rng = p.rng

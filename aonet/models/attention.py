@@ -53,8 +53,11 @@ class SelfAttention2d(nn.Module):
         q, k = F.pad(q, pad).contiguous(), F.pad(k, pad).contiguous()
         a = F.scaled_dot_product_attention(q[:, None], k[:, None], v[:, None], scale=1.0)[:, 0]  # (B, N, Cv)
         # back to (B, Cv, H, W) in z's memory format, so gamma = 0 reproduces z bit for bit downstream
-        fmt = torch.channels_last if z.is_contiguous(memory_format=torch.channels_last) and not z.is_contiguous() \
+        fmt = (
+            torch.channels_last
+            if z.is_contiguous(memory_format=torch.channels_last) and not z.is_contiguous()
             else torch.contiguous_format
+        )
         a = a.transpose(1, 2).reshape(b, -1, h, w).contiguous(memory_format=fmt)
         return self.out(a) if self.out is not None else a
 

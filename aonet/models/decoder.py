@@ -37,7 +37,13 @@ class ConditionalNorm(nn.Module):
     """
 
     def __init__(
-        self, c_dim: int, f_dim: int, *, norm: Literal["cbn", "adain"] = "cbn", eps: float = 1e-5, fused: bool = False
+        self,
+        c_dim: int,
+        f_dim: int,
+        *,
+        norm: Literal["cbn", "adain"] = "cbn",
+        eps: float = 1e-5,
+        fused: bool = False,
     ):
         super().__init__()
         if norm not in ("cbn", "adain"):
@@ -63,10 +69,14 @@ class ConditionalNorm(nn.Module):
         if self.bn is None:  # AdaIN: biased variance over the points of each sample
             var, mean = torch.var_mean(x, dim=1, keepdim=True, correction=0)
             out = gamma * (x - mean) * torch.rsqrt(var + self.eps) + beta
-        elif self.training or not self.bn.track_running_stats:  # also SyncBatchNorm / GlobalBatchNorm under DDP
+        elif (
+            self.training or not self.bn.track_running_stats
+        ):  # also SyncBatchNorm / GlobalBatchNorm under DDP
             out = gamma * self.bn(x.reshape(-1, x.shape[-1])).view_as(x) + beta
         else:
-            scale = gamma * torch.rsqrt(self.bn.running_var + self.eps)  # eval: BN + affine as one scale/shift
+            scale = gamma * torch.rsqrt(
+                self.bn.running_var + self.eps
+            )  # eval: BN + affine as one scale/shift
             shift = beta - self.bn.running_mean * scale
             out = torch.addcmul(shift, x, scale)
         return torch.relu(out) if relu else out

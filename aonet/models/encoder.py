@@ -84,8 +84,10 @@ class ResNet(nn.Module):
     def _make_layer(self, planes: int, n_blocks: int, stride: int = 1) -> nn.Sequential:
         downsample = None
         if stride != 1 or self.inplanes != planes:
-            downsample = nn.Sequential(nn.Conv2d(self.inplanes, planes, kernel_size=1, stride=stride, bias=False),
-                                       nn.BatchNorm2d(planes))
+            downsample = nn.Sequential(
+                nn.Conv2d(self.inplanes, planes, kernel_size=1, stride=stride, bias=False),
+                nn.BatchNorm2d(planes),
+            )
         layers = [BasicBlock(self.inplanes, planes, stride, downsample)]
         self.inplanes = planes
         layers += [BasicBlock(planes, planes) for _ in range(1, n_blocks)]
@@ -141,7 +143,9 @@ class ResNetEncoder(nn.Module):
         self.fc = nn.Linear(width * 8, c_dim)
         self.attention = nn.ModuleDict(
             {
-                str(i): SelfAttention2d(width * 2 ** (i - 1), reduction=attention_reduction, form=attention_form)
+                str(i): SelfAttention2d(
+                    width * 2 ** (i - 1), reduction=attention_reduction, form=attention_form
+                )
                 for i in layers
             }
         )
@@ -197,4 +201,6 @@ class ResNetEncoder(nn.Module):
         state = {k: v for k, v in state.items() if not k.startswith("fc.")}
         missing, unexpected = self.features.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise AonetError(f"{source}: does not match the backbone (missing {missing}, unexpected {unexpected})")
+            raise AonetError(
+                f"{source}: does not match the backbone (missing {missing}, unexpected {unexpected})"
+            )

@@ -32,8 +32,15 @@ def _relu_bits_(x: torch.Tensor) -> torch.Tensor:
     return x
 
 
-def _folded_logits(points: torch.Tensor, w_p: torch.Tensor, blocks: tuple, s: torch.Tensor, t: torch.Tensor,
-                   w_out: torch.Tensor, b_out: torch.Tensor) -> torch.Tensor:
+def _folded_logits(
+    points: torch.Tensor,
+    w_p: torch.Tensor,
+    blocks: tuple,
+    s: torch.Tensor,
+    t: torch.Tensor,
+    w_out: torch.Tensor,
+    b_out: torch.Tensor,
+) -> torch.Tensor:
     """FoldedDecoder's computation in plain operations, for torch.compile to fuse (`FoldedDecoder(compile=True)`)."""
     net = points.float() @ w_p
     for s0, t0, w0, b0, w1 in blocks:
@@ -100,7 +107,11 @@ class FoldedDecoder:
 
     @torch.no_grad()
     def __init__(
-        self, decoder: OccupancyDecoder, c: torch.Tensor, dtype: torch.dtype = torch.float32, compile: bool = False
+        self,
+        decoder: OccupancyDecoder,
+        c: torch.Tensor,
+        dtype: torch.dtype = torch.float32,
+        compile: bool = False,
     ):
         if decoder.training:
             raise ValueError("FoldedDecoder needs the decoder in eval mode (BatchNorm running statistics)")

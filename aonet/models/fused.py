@@ -60,7 +60,8 @@ class _CBNReLU(torch.autograd.Function):
     def forward(ctx, x, gamma, beta, running_mean, running_var, momentum: float, eps: float):
         f = x.shape[-1]
         xhat, mean, invstd = torch.native_batch_norm(
-            x.reshape(-1, f), None, None, running_mean, running_var, True, momentum, eps)
+            x.reshape(-1, f), None, None, running_mean, running_var, True, momentum, eps
+        )
         xhat = xhat.view_as(x)
         scale, shift = gamma.to(x.dtype)[:, None], beta.to(x.dtype)[:, None]  # (B, 1, F)
         y = torch.addcmul(shift, xhat, scale).relu_()
@@ -76,8 +77,17 @@ class _CBNReLU(torch.autograd.Function):
         dbeta = g.sum(dim=1)  # (B, F)
         dgamma = (g * xhat).sum(dim=1)
         dx = torch.ops.aten.native_batch_norm_backward(
-            (g * scale).reshape(-1, f), x.reshape(-1, f), None, None, None, mean, invstd, True, ctx.eps,
-            [True, False, False])[0]
+            (g * scale).reshape(-1, f),
+            x.reshape(-1, f),
+            None,
+            None,
+            None,
+            mean,
+            invstd,
+            True,
+            ctx.eps,
+            [True, False, False],
+        )[0]
         return dx.view_as(x), dgamma.to(ctx.dtypes[0]), dbeta.to(ctx.dtypes[1]), None, None, None, None
 
 

@@ -95,7 +95,9 @@ points (B, T, 3) in the object frame and codes (B, c_dim) to occupancy logits (B
 
 def _onet_decoder(cfg: ModelConfig) -> OccupancyDecoder:
     """ONet's conditional ResNet decoder (`DecoderCBatchNorm`), with CBN or AdaIN as `cfg.decoder_norm`."""
-    return OccupancyDecoder(c_dim=cfg.c_dim, hidden_size=cfg.hidden_size, n_blocks=cfg.n_blocks, norm=cfg.decoder_norm)
+    return OccupancyDecoder(
+        c_dim=cfg.c_dim, hidden_size=cfg.hidden_size, n_blocks=cfg.n_blocks, norm=cfg.decoder_norm
+    )
 
 
 DECODERS: dict[str, DecoderBuilder] = {"onet": _onet_decoder}
@@ -113,7 +115,9 @@ def _model_config(preset_or_config: str | ModelConfig | object) -> ModelConfig:
         return preset_or_config.model
     if isinstance(preset_or_config, ModelConfig):
         return preset_or_config
-    raise AonetError(f"build_model: expected a preset name or a config, got {type(preset_or_config).__name__}")
+    raise AonetError(
+        f"build_model: expected a preset name or a config, got {type(preset_or_config).__name__}"
+    )
 
 
 def build_model(preset_or_config: str | ModelConfig | object = "onet") -> OccupancyNetwork:
@@ -129,7 +133,9 @@ def build_model(preset_or_config: str | ModelConfig | object = "onet") -> Occupa
     cfg = _model_config(preset_or_config)
     validate_config(cfg)
     if cfg.decoder not in DECODERS:
-        raise AonetError(f"model.decoder = {cfg.decoder!r}: no such decoder; registered: {', '.join(DECODERS)}")
+        raise AonetError(
+            f"model.decoder = {cfg.decoder!r}: no such decoder; registered: {', '.join(DECODERS)}"
+        )
     encoder = ResNetEncoder(
         c_dim=cfg.c_dim,
         attention_layers=cfg.attention_layers,

@@ -1,9 +1,9 @@
 """Training: `train(cfg, out_dir) -> run_dir`, resumable bit for bit, single process or DDP (`torchrun`).
 
-Loss (Mescheder et al., CVPR 2019; im2mesh `onet/training.py`, `compute_loss`): binary cross-entropy on the occupancy logits,
-summed over the T sampled points of a shape and averaged over the batch. Data order and sampling are a pure
-function of (seed, step), so a resumed run rebuilds exactly the batches an uninterrupted run would see, and
-`train.batch_size` is the *global* batch: under DDP each of W ranks loads 1/W of it, gradients are averaged and
+Loss (Mescheder et al., CVPR 2019; im2mesh `onet/training.py`, `compute_loss`): binary cross-entropy on the
+occupancy logits, summed over the T sampled points of a shape and averaged over the batch. Data order and sampling
+are a pure function of (seed, step), so a resumed run rebuilds exactly the batches an uninterrupted run would see,
+and `train.batch_size` is the *global* batch: under DDP each of W ranks loads 1/W of it, gradients are averaged and
 BatchNorm statistics are synchronised over the ranks (`train.sync_bn`).
 
 Modules:
@@ -30,7 +30,23 @@ from aonet.training.trainer import Trainer, train
 from aonet.training.validation import render_predictions, validate
 
 __all__ = [
-    "LATEST", "LOG_FILE", "RUNTIME_FIELDS", "SUMMARY_FILE", "TRAIN_CONFIG_FILE", "GlobalBatchNorm", "StepBatchSampler",
-    "Trainer", "TrainingDiverged", "command_config", "convert_batchnorm", "lr_factor", "occupancy_loss", "read_log", "render_predictions",
-    "resolve_resume_config", "step_indices", "train", "validate",
+    "LATEST",
+    "LOG_FILE",
+    "RUNTIME_FIELDS",
+    "SUMMARY_FILE",
+    "TRAIN_CONFIG_FILE",
+    "GlobalBatchNorm",
+    "StepBatchSampler",
+    "Trainer",
+    "TrainingDiverged",
+    "command_config",
+    "convert_batchnorm",
+    "lr_factor",
+    "occupancy_loss",
+    "read_log",
+    "render_predictions",
+    "resolve_resume_config",
+    "step_indices",
+    "train",
+    "validate",
 ]

@@ -24,8 +24,17 @@ def batch_is_finite(batch: dict[str, torch.Tensor]) -> bool:
     return all(bool(torch.isfinite(batch[k]).all()) for k in BATCH_KEYS)
 
 
-def divergence_message(loss_value: float, step: int, run_dir: Path, cfg: Config, batch: dict[str, torch.Tensor],
-                       keys: list[tuple[int, int]], train_ds: Any, model: nn.Module, bad_data: bool) -> str:
+def divergence_message(
+    loss_value: float,
+    step: int,
+    run_dir: Path,
+    cfg: Config,
+    batch: dict[str, torch.Tensor],
+    keys: list[tuple[int, int]],
+    train_ds: Any,
+    model: nn.Module,
+    bad_data: bool,
+) -> str:
     """Why the loss of step `step + 1` is not finite -- bad training data or diverged weights -- and what is left.
 
     Args:
@@ -34,24 +43,34 @@ def divergence_message(loss_value: float, step: int, run_dir: Path, cfg: Config,
     """
     at = latest_step(run_dir)
     if at is None:
-        kept = (f"No checkpoint was saved before (the first is written at step {cfg.train.checkpoint_every}), "
-                "so there is nothing to resume")
+        kept = (
+            f"No checkpoint was saved before (the first is written at step {cfg.train.checkpoint_every}), "
+            "so there is nothing to resume"
+        )
     else:
         kept = f"The last good checkpoint is {run_dir / LATEST} (step {at})"
     if bad_data:
         where = _bad_shapes(batch, keys, train_ds) or "another process's share"
-        return (f"training loss became {loss_value} at step {step + 1} because the training data is not finite: "
-                f"NaN or inf in {where} of {cfg.data.root}; stopped. Fix or remove those shapes (the learning rate "
-                f"is not the cause). {kept}")
+        return (
+            f"training loss became {loss_value} at step {step + 1} because the training data is not finite: "
+            f"NaN or inf in {where} of {cfg.data.root}; stopped. Fix or remove those shapes (the learning rate "
+            f"is not the cause). {kept}"
+        )
     weights_bad = [n for n, p in model.named_parameters() if not bool(torch.isfinite(p).all())]
-    cause = (f"the weights are not finite ({', '.join(weights_bad[:3])}{' ...' if len(weights_bad) > 3 else ''}): "
-             "training diverged" if weights_bad else "the network's output overflowed")
-    return (f"training loss became {loss_value} at step {step + 1}: {cause}; stopped. {kept}; try a lower "
-            "train.lr or train.amp=none")
+    cause = (
+        f"the weights are not finite ({', '.join(weights_bad[:3])}{' ...' if len(weights_bad) > 3 else ''}): "
+        "training diverged"
+        if weights_bad
+        else "the network's output overflowed"
+    )
+    return (
+        f"training loss became {loss_value} at step {step + 1}: {cause}; stopped. {kept}; try a lower "
+        "train.lr or train.amp=none"
+    )
 
 
 def _bad_shapes(batch: dict[str, torch.Tensor], keys: list[tuple[int, int]], train_ds: Any) -> str:
-    """"synset/model (points, image), ..." for the items of this rank's batch with a non-finite field ("" if none)."""
+    """ "synset/model (points, image), ..." for the items of this rank's batch with a non-finite field ("" if none)."""
     models = getattr(train_ds, "models", None)
     bad: dict[str, list[str]] = {}
     for field_name in BATCH_KEYS:

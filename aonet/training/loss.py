@@ -1,7 +1,7 @@
 """The training objective and the autocast context shared by training and validation.
 
-Loss (Mescheder et al., CVPR 2019; im2mesh `onet/training.py`, `Trainer.compute_loss`): binary cross-entropy on the occupancy
-logits, summed over the T sampled points of a shape and averaged over the batch.
+Loss (Mescheder et al., CVPR 2019; im2mesh `onet/training.py`, `Trainer.compute_loss`): binary cross-entropy on
+the occupancy logits, summed over the T sampled points of a shape and averaged over the batch.
 """
 
 from __future__ import annotations

@@ -22,8 +22,14 @@ from aonet.training.runlog import LATEST, TRAIN_CONFIG_FILE, read_train_config
 log = logging.getLogger("aonet.training")
 
 RUNTIME_FIELDS = (
-    "train.max_steps", "train.max_time", "data.root", "data.workers", "train.device",
-    "train.tensorboard", "train.n_render", "train.keep_freed_memory",
+    "train.max_steps",
+    "train.max_time",
+    "data.root",
+    "data.workers",
+    "train.device",
+    "train.tensorboard",
+    "train.n_render",
+    "train.keep_freed_memory",
 )
 """Config fields that may differ between a run and its resumption: the step and time budget, where the data
 lives and how many processes load it (the data order does not depend on it), the device (a requeued job may land
@@ -34,7 +40,7 @@ under DDP), `train.compile`, `train.amp`, and the schedule and clipping fields."
 
 
 def diff_configs(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[str]:
-    """"field: run has A, requested B" for every field of config dicts `a` (the run) and `b` that differs,
+    """ "field: run has A, requested B" for every field of config dicts `a` (the run) and `b` that differs,
     RUNTIME_FIELDS and the name excepted."""
     out = []
     for key in sorted(set(a) | set(b)):
@@ -63,7 +69,9 @@ def check_run_folder(run_dir: Path, cfg: Config, resume: bool) -> TrainingCheckp
     latest_path = run_dir / LATEST
     if latest_path.is_file():
         if not resume:
-            raise AonetError(f"{run_dir} already holds a training run; pass resume (--resume) or choose another --out")
+            raise AonetError(
+                f"{run_dir} already holds a training run; pass resume (--resume) or choose another --out"
+            )
         ckpt = load_checkpoint(latest_path)
         diffs = diff_configs(config_to_dict(ckpt.config), config_to_dict(cfg))
         if diffs:
@@ -127,18 +135,23 @@ def resolve_resume_config(
         return cfg
     requested = [("--set", with_settings(copy_config(base), data_root, device, overrides))]
     if preset is not None:
-        requested.append((f"--preset {preset}", with_settings(get_config(preset), data_root, device, overrides)))
+        requested.append(
+            (f"--preset {preset}", with_settings(get_config(preset), data_root, device, overrides))
+        )
     for label, cfg in requested:
         diffs = diff_configs(config_to_dict(base), config_to_dict(cfg))
         if diffs:
             raise AonetError(
                 f"{run_dir}: --resume continues the run's own config, but {label} differs from it: "
-                + "; ".join(diffs) + " (drop those options, or start a new run with another --out)"
+                + "; ".join(diffs)
+                + " (drop those options, or start a new run with another --out)"
             )
     cfg = requested[0][1]
     if not (run_dir / LATEST).is_file() and is_main:
-        log.info(f"{run_dir}: no checkpoint yet (the first is written at step {cfg.train.checkpoint_every}); "
-                 f"starting the run's own config ({cfg.name}, from {TRAIN_CONFIG_FILE}) from step 0")
+        log.info(
+            f"{run_dir}: no checkpoint yet (the first is written at step {cfg.train.checkpoint_every}); "
+            f"starting the run's own config ({cfg.name}, from {TRAIN_CONFIG_FILE}) from step 0"
+        )
     return cfg
 
 
@@ -158,7 +171,9 @@ def command_config(
         AonetError: see `resolve_resume_config`; an unknown preset or a bad override.
     """
     if resume:
-        return resolve_resume_config(run_dir, preset=preset, data_root=data_root, device=device, overrides=overrides)
+        return resolve_resume_config(
+            run_dir, preset=preset, data_root=data_root, device=device, overrides=overrides
+        )
     return with_settings(get_config(preset or "onet"), data_root, device, overrides)
 
 
@@ -178,8 +193,10 @@ def _run_config(run_dir: Path, is_main: bool) -> Config | None:
     if from_checkpoint is not None and from_file is not None and is_main:
         stale = diff_configs(config_to_dict(from_checkpoint), config_to_dict(from_file))
         if stale:
-            log.warning(f"{run_dir / TRAIN_CONFIG_FILE} differs from the config in {latest} "
-                        f"({'; '.join(stale)}); resuming with the checkpoint's")
+            log.warning(
+                f"{run_dir / TRAIN_CONFIG_FILE} differs from the config in {latest} "
+                f"({'; '.join(stale)}); resuming with the checkpoint's"
+            )
     return from_checkpoint if from_checkpoint is not None else from_file
 
 

@@ -1,11 +1,11 @@
 """The files of a run directory besides the weights: names, the event log, the summary, the run's config.
 
-    config.json, model.safetensors   best model by `train.select_metric` (written by `aonet.checkpoint.save_model`)
-    checkpoints/latest.safetensors   resumable state every `train.checkpoint_every` steps and at the end
-    train_config.json                the config the run was started (or last resumed) with, before its first step
-    log.jsonl                        one JSON object per train log / validation event
-    summary.json                     final step, best step and metric, stop reason, timing
-    tb/                              TensorBoard scalars and rendered predictions
+config.json, model.safetensors   best model by `train.select_metric` (written by `aonet.checkpoint.save_model`)
+checkpoints/latest.safetensors   resumable state every `train.checkpoint_every` steps and at the end
+train_config.json                the config the run was started (or last resumed) with, before its first step
+log.jsonl                        one JSON object per train log / validation event
+summary.json                     final step, best step and metric, stop reason, timing
+tb/                              TensorBoard scalars and rendered predictions
 """
 
 from __future__ import annotations

@@ -51,7 +51,9 @@ class StepBatchSampler(Sampler[list[tuple[int, int]]]):
     Rank r of W takes the contiguous slice [r*B/W, (r+1)*B/W) of each global batch of B items.
     """
 
-    def __init__(self, n: int, batch_size: int, seed: int, start: int, stop: int, rank: int = 0, world: int = 1):
+    def __init__(
+        self, n: int, batch_size: int, seed: int, start: int, stop: int, rank: int = 0, world: int = 1
+    ):
         if batch_size % world:
             raise AonetError(f"train.batch_size={batch_size} is not divisible by the world size {world}")
         self.n, self.batch_size, self.seed = n, batch_size, seed
@@ -64,7 +66,9 @@ class StepBatchSampler(Sampler[list[tuple[int, int]]]):
     def share(self, step: int) -> list[tuple[int, int]]:
         """This rank's (epoch, index) keys of global batch `step`."""
         share = self.batch_size // self.world
-        return step_indices(self.n, self.batch_size, self.seed, step)[self.rank * share : (self.rank + 1) * share]
+        return step_indices(self.n, self.batch_size, self.seed, step)[
+            self.rank * share : (self.rank + 1) * share
+        ]
 
     def __len__(self) -> int:
         return max(0, self.stop - self.start)
@@ -105,10 +109,17 @@ class ValItems(Dataset):
         item = self.ds[idx]
         pts, occ = item["points_iou"], item["occupancies_iou"]
         if self.n_iou is not None and self.n_iou < len(pts):
-            choice = np.sort(np.random.default_rng([self.seed, idx]).choice(len(pts), self.n_iou, replace=False))
+            choice = np.sort(
+                np.random.default_rng([self.seed, idx]).choice(len(pts), self.n_iou, replace=False)
+            )
             pts, occ = pts[choice], occ[choice]
-        return {"image": item["image"], "points": item["points"], "occupancies": item["occupancies"],
-                "points_iou": pts, "occupancies_iou": occ}
+        return {
+            "image": item["image"],
+            "points": item["points"],
+            "occupancies": item["occupancies"],
+            "points_iou": pts,
+            "occupancies_iou": occ,
+        }
 
 
 def default_datasets(cfg: Config) -> tuple[Any, Any]:
@@ -121,9 +132,13 @@ def default_datasets(cfg: Config) -> tuple[Any, Any]:
 
     root = Path(cfg.data.root)
     if not root.is_dir():
-        raise FileNotFoundError(f"data.root {root}: no such dataset folder (build one with `aonet build-data`)")
+        raise FileNotFoundError(
+            f"data.root {root}: no such dataset folder (build one with `aonet build-data`)"
+        )
     cats = list(cfg.data.categories) or None
-    common = dict(categories=cats, img_size=cfg.data.img_size, n_points=cfg.data.n_points, seed=cfg.train.seed)
+    common = dict(
+        categories=cats, img_size=cfg.data.img_size, n_points=cfg.data.n_points, seed=cfg.train.seed
+    )
     train_ds = ShapeNetDataset(root, cfg.data.train_split, random_view=True, **common)
     val_ds = ShapeNetDataset(root, cfg.data.val_split, random_view=False, with_points_iou=True, **common)
     return train_ds, val_ds

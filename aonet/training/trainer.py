@@ -68,9 +68,18 @@ class Trainer:
     "elapsed"} (saved in the checkpoint), step (optimizer steps taken).
     """
 
-    def __init__(self, cfg: Config, run_dir: Path, *, device: torch.device, env: DistEnv,
-                 ckpt: TrainingCheckpoint | None = None, progress: bool = True,
-                 on_step: Callable[[int, float], None] | None = None, allocator_tuned: bool = False):
+    def __init__(
+        self,
+        cfg: Config,
+        run_dir: Path,
+        *,
+        device: torch.device,
+        env: DistEnv,
+        ckpt: TrainingCheckpoint | None = None,
+        progress: bool = True,
+        on_step: Callable[[int, float], None] | None = None,
+        allocator_tuned: bool = False,
+    ):
         self.cfg, self.tc, self.run_dir = cfg, cfg.train, run_dir
         self.device, self.env, self.ckpt = device, env, ckpt
         self.progress, self.on_step, self.allocator_tuned = progress, on_step, allocator_tuned
@@ -104,8 +113,10 @@ class Trainer:
         if len(train_ds) == 0:
             raise AonetError(f"training split {self.cfg.data.train_split!r} of {self.cfg.data.root} is empty")
         if self.tc.batch_size % self.env.world:
-            raise AonetError(f"train.batch_size={self.tc.batch_size} must be divisible by the number of processes "
-                             f"({self.env.world})")
+            raise AonetError(
+                f"train.batch_size={self.tc.batch_size} must be divisible by the number of processes "
+                f"({self.env.world})"
+            )
         self.train_ds, self.val_ds = train_ds, val_ds
 
     def _setup_model(self) -> None:
@@ -119,8 +130,9 @@ class Trainer:
         self.model = build_model(self.cfg.model).to(device)
         # the fused CBN + ReLU node computes per-process batch statistics: off when DDP synchronises them
         set_fused(self.model, not (self.env.distributed and tc.sync_bn))
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tc.lr, betas=tuple(tc.betas),
-                                          weight_decay=tc.weight_decay)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=tc.lr, betas=tuple(tc.betas), weight_decay=tc.weight_decay
+        )
         self.scaler = torch.amp.GradScaler("cuda", enabled=tc.amp == "fp16")
         if self.ckpt is not None:
             self._restore(self.ckpt)
@@ -134,8 +146,9 @@ class Trainer:
 
             if tc.sync_bn:
                 convert_batchnorm(self.model, device)
-            self.fwd_model = DistributedDataParallel(self.model,
-                                                     device_ids=[device.index] if device.type == "cuda" else None)
+            self.fwd_model = DistributedDataParallel(
+                self.model, device_ids=[device.index] if device.type == "cuda" else None
+            )
         if tc.compile:
             self.fwd_model = torch.compile(self.fwd_model)
 
@@ -154,12 +167,17 @@ class Trainer:
         loader_kw: dict[str, Any] = dict(num_workers=workers, pin_memory=self.device.type == "cuda")
         if workers > 0:
             loader_kw.update(prefetch_factor=4, worker_init_fn=threads.worker_init)  # one thread per worker
-        self.sampler = StepBatchSampler(len(self.train_ds), tc.batch_size, tc.seed, self.start_step, tc.max_steps,
-                                        env.rank, env.world)
+        self.sampler = StepBatchSampler(
+            len(self.train_ds), tc.batch_size, tc.seed, self.start_step, tc.max_steps, env.rank, env.world
+        )
         self.loader = DataLoader(TrainItems(self.train_ds), batch_sampler=self.sampler, **loader_kw)
         val_indices = list(range(env.rank, len(self.val_ds), env.world))
-        self.val_loader = DataLoader(ValItems(self.val_ds, tc.val_points, tc.seed, val_indices),
-                                     batch_size=tc.val_batch_size, shuffle=False, **loader_kw)
+        self.val_loader = DataLoader(
+            ValItems(self.val_ds, tc.val_points, tc.seed, val_indices),
+            batch_size=tc.val_batch_size,
+            shuffle=False,
+            **loader_kw,
+        )
         if env.is_main and tc.tensorboard and tc.n_render > 0:
             all_points = ValItems(self.val_ds, None, tc.seed)
             self.render_items = [all_points[i] for i in range(min(tc.n_render, len(self.val_ds)))]
@@ -173,7 +191,9 @@ class Trainer:
         if tc.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(str(run_dir / "tb"), purge_step=self.start_step if self.start_step else None)
+            self.writer = SummaryWriter(
+                str(run_dir / "tb"), purge_step=self.start_step if self.start_step else None
+            )
         n_params = sum(p.numel() for p in self.model.parameters())
         log.info(
             f"aonet train: {cfg.name} -> {run_dir} | device {self.device} ({torch.get_num_threads()} threads), "
@@ -203,8 +223,11 @@ class Trainer:
         local_loss = float(loss.detach())
         bad_data = not math.isfinite(local_loss) and not batch_is_finite(batch)
         over_time = tc.max_time > 0 and time.monotonic() - self.t_start >= tc.max_time
-        flags = torch.tensor([local_loss, float(over_time), float(bad_data), *self.signals.flags()],
-                             dtype=torch.float64, device=device)
+        flags = torch.tensor(
+            [local_loss, float(over_time), float(bad_data), *self.signals.flags()],
+            dtype=torch.float64,
+            device=device,
+        )
         if self.env.distributed:
             import torch.distributed as dist
 
@@ -212,9 +235,19 @@ class Trainer:
             flags[0] /= self.env.world
         loss_value = float(flags[0])
         if not math.isfinite(loss_value):
-            raise TrainingDiverged(divergence_message(
-                loss_value, self.step, self.run_dir, self.cfg, batch, self.sampler.share(self.step), self.train_ds,
-                self.model, bool(flags[2] > 0)))
+            raise TrainingDiverged(
+                divergence_message(
+                    loss_value,
+                    self.step,
+                    self.run_dir,
+                    self.cfg,
+                    batch,
+                    self.sampler.share(self.step),
+                    self.train_ds,
+                    self.model,
+                    bool(flags[2] > 0),
+                )
+            )
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self._optimizer_step()
@@ -264,7 +297,9 @@ class Trainer:
         Returns:
             {"loss", "iou"} (iou NaN when no validation shape has one: see `aonet.training.validation`).
         """
-        sums = validate(self.model, self.val_loader, threshold=self.tc.threshold, device=self.device, amp=self.tc.amp)
+        sums = validate(
+            self.model, self.val_loader, threshold=self.tc.threshold, device=self.device, amp=self.tc.amp
+        )
         if self.env.distributed:
             keys = ("loss_sum", "iou_sum", "iou_n", "n")
             sums = dict(zip(keys, all_reduce_sum([sums[k] for k in keys], self.device), strict=True))
@@ -275,19 +310,35 @@ class Trainer:
         if better:
             self.state["best"], self.state["best_step"] = result[self.tc.select_metric], self.step
             save_model(self.model, self.run_dir, config=self.cfg)
-        write_event(self.run_dir, {"event": "val", "step": self.step, "val_loss": result["loss"],
-                                   "val_iou": result["iou"], "best": self.state["best"],
-                                   "best_step": self.state["best_step"]})
+        write_event(
+            self.run_dir,
+            {
+                "event": "val",
+                "step": self.step,
+                "val_loss": result["loss"],
+                "val_iou": result["iou"],
+                "best": self.state["best"],
+                "best_step": self.state["best_step"],
+            },
+        )
         if self.writer is not None:
             self.writer.add_scalar("val/loss", result["loss"], self.step)
             self.writer.add_scalar("val/iou", result["iou"], self.step)
             if self.render_items:
-                self.writer.add_image("val/predictions",
-                                      render_predictions(self.model, self.render_items, device=self.device), self.step)
-        best = ("no best yet" if self.state["best"] is None
-                else f"best {self.state['best']:.4f} at {self.state['best_step']}")
-        log.info(f"step {self.step}: val loss {result['loss']:.3f}, val IoU {result['iou']:.4f}"
-                 + (" (best)" if better else f" ({best})"))
+                self.writer.add_image(
+                    "val/predictions",
+                    render_predictions(self.model, self.render_items, device=self.device),
+                    self.step,
+                )
+        best = (
+            "no best yet"
+            if self.state["best"] is None
+            else f"best {self.state['best']:.4f} at {self.state['best_step']}"
+        )
+        log.info(
+            f"step {self.step}: val loss {result['loss']:.3f}, val IoU {result['iou']:.4f}"
+            + (" (best)" if better else f" ({best})")
+        )
         return result
 
     def _is_better(self, value: float) -> bool:
@@ -304,8 +355,14 @@ class Trainer:
         self.state["elapsed"] = self.elapsed_before + time.monotonic() - self.t_start
         if self.env.is_main:
             self.state["step"] = self.step
-            save_checkpoint(self.run_dir / LATEST, model=self.model, config=self.cfg, optimizer=self.optimizer,
-                            scaler=self.scaler, train_state=dict(self.state))
+            save_checkpoint(
+                self.run_dir / LATEST,
+                model=self.model,
+                config=self.cfg,
+                optimizer=self.optimizer,
+                scaler=self.scaler,
+                train_state=dict(self.state),
+            )
 
     def run(self) -> Path:
         """Train from the start step to max_steps (or max_time, or a signal), validate the final weights, save
@@ -318,8 +375,13 @@ class Trainer:
         if self.env.is_main and self.progress:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=self.tc.max_steps, initial=self.start_step, desc="train", unit="step",
-                            dynamic_ncols=True)
+            self.bar = tqdm(
+                total=self.tc.max_steps,
+                initial=self.start_step,
+                desc="train",
+                unit="step",
+                dynamic_ncols=True,
+            )
         self.t_start = time.monotonic()
         self.elapsed_before = float(self.state.get("elapsed", 0.0))
         self.signals.install()
@@ -331,7 +393,9 @@ class Trainer:
         except KeyboardInterrupt:
             if self.env.is_main:
                 self.save()
-                log.info(f"interrupted at step {self.step}; saved {self.run_dir / LATEST} (resume with --resume)")
+                log.info(
+                    f"interrupted at step {self.step}; saved {self.run_dir / LATEST} (resume with --resume)"
+                )
             raise
         finally:
             self._close()
@@ -351,7 +415,9 @@ class Trainer:
                 self.last_val_step = self.step
             if self.step % self.tc.checkpoint_every == 0:
                 self.save()
-            if result.signal is not None and self.step < self.tc.max_steps:  # a signal on any rank: all stop here
+            if (
+                result.signal is not None and self.step < self.tc.max_steps
+            ):  # a signal on any rank: all stop here
                 return result.signal
             if result.over_time:
                 return "max_time"
@@ -363,18 +429,28 @@ class Trainer:
             import torch.distributed as dist
 
             dist.barrier()  # no rank exits before rank 0 has saved
-        raise Interrupted(f"stopped by {name} at step {self.step}; saved {self.run_dir / LATEST} "
-                          f"(resume with: aonet train --out {self.run_dir} --resume)", StopSignals.EXIT_CODES[name])
+        raise Interrupted(
+            f"stopped by {name} at step {self.step}; saved {self.run_dir / LATEST} "
+            f"(resume with: aonet train --out {self.run_dir} --resume)",
+            StopSignals.EXIT_CODES[name],
+        )
 
     def _finish(self) -> None:
         """Validate the final weights (they may be the best) unless just done, make sure model.safetensors
         exists, and save latest."""
         has_val = len(self.val_ds) > 0
-        if has_val and self.last_val_step != self.step and (self.step > self.start_step or self.state["best"] is None):
+        if (
+            has_val
+            and self.last_val_step != self.step
+            and (self.step > self.start_step or self.state["best"] is None)
+        ):
             self.validate()
         if self.env.is_main and (not has_val or self.state["best"] is None):
-            why = (f"validation split {self.cfg.data.val_split!r} is empty" if not has_val
-                   else f"no validation gave a finite val {self.tc.select_metric}")
+            why = (
+                f"validation split {self.cfg.data.val_split!r} is empty"
+                if not has_val
+                else f"no validation gave a finite val {self.tc.select_metric}"
+            )
             log.warning(f"{why}: {MODEL_FILE} holds the final weights")
             save_model(self.model, self.run_dir, config=self.cfg)
         self.save()
@@ -389,14 +465,24 @@ class Trainer:
     def _write_summary(self, stop_reason: str) -> None:
         tc, state = self.tc, self.state
         summary = {
-            "step": self.step, "max_steps": tc.max_steps, "stopped": stop_reason, "metric": tc.select_metric,
-            "best": state["best"], "best_step": state["best_step"], "elapsed_s": state["elapsed"],
-            "device": str(self.device), "world_size": self.env.world, "model": str(self.run_dir / MODEL_FILE),
-            "config": str(self.run_dir / CONFIG_FILE), "allocator_tuned": self.allocator_tuned,
+            "step": self.step,
+            "max_steps": tc.max_steps,
+            "stopped": stop_reason,
+            "metric": tc.select_metric,
+            "best": state["best"],
+            "best_step": state["best_step"],
+            "elapsed_s": state["elapsed"],
+            "device": str(self.device),
+            "world_size": self.env.world,
+            "model": str(self.run_dir / MODEL_FILE),
+            "config": str(self.run_dir / CONFIG_FILE),
+            "allocator_tuned": self.allocator_tuned,
         }
         atomic_write_json(self.run_dir / SUMMARY_FILE, summary)
-        log.info(f"done: step {self.step} ({stop_reason}); best val {tc.select_metric} {state['best']} at step "
-                 f"{state['best_step']} -> {self.run_dir / MODEL_FILE}")
+        log.info(
+            f"done: step {self.step} ({stop_reason}); best val {tc.select_metric} {state['best']} at step "
+            f"{state['best_step']} -> {self.run_dir / MODEL_FILE}"
+        )
 
 
 # ------------------------------------------------------------------------------------------------ entry point
@@ -487,8 +573,16 @@ def train(
     validate_config(cfg)
     env = DistEnv.from_environ()
     device = prepare_device(cfg.train, env)
-    trainer = Trainer(cfg, run_dir, device=device, env=env, ckpt=ckpt, progress=progress, on_step=on_step,
-                      allocator_tuned=tune_allocator(cfg.train, device))
+    trainer = Trainer(
+        cfg,
+        run_dir,
+        device=device,
+        env=env,
+        ckpt=ckpt,
+        progress=progress,
+        on_step=on_step,
+        allocator_tuned=tune_allocator(cfg.train, device),
+    )
     with process_group(env, device):
         trainer.setup(train_dataset, val_dataset)
         return trainer.run()

@@ -57,7 +57,9 @@ def validate(
         with autocast(device, amp):
             c = model.encode(images)
             logits = model.decode(batch["points"].to(device), c)
-        bce = F.binary_cross_entropy_with_logits(logits.float(), batch["occupancies"].to(device).float(), reduction="none")
+        bce = F.binary_cross_entropy_with_logits(
+            logits.float(), batch["occupancies"].to(device).float(), reduction="none"
+        )
         loss_sum += float(bce.sum())
         pred = _predict_inside(model, batch["points_iou"].to(device), c, logit_tau, device, amp, chunk_points)
         gt = (batch["occupancies_iou"] >= 0.5).numpy()
@@ -70,8 +72,15 @@ def validate(
     return {"loss_sum": loss_sum, "iou_sum": iou_sum, "iou_n": iou_n, "n": n}
 
 
-def _predict_inside(model: nn.Module, points: torch.Tensor, c: Any, logit_tau: float, device: torch.device,
-                    amp: str, chunk_points: int) -> np.ndarray:
+def _predict_inside(
+    model: nn.Module,
+    points: torch.Tensor,
+    c: Any,
+    logit_tau: float,
+    device: torch.device,
+    amp: str,
+    chunk_points: int,
+) -> np.ndarray:
     """(B, N) bool: logit >= logit(tau) at `points` (B, N, 3), decoded in chunks of about `chunk_points` points."""
     step = max(1, chunk_points // points.shape[0])
     chunks = []
@@ -84,13 +93,19 @@ def _predict_inside(model: nn.Module, points: torch.Tensor, c: Any, logit_tau: f
 def mean_metrics(sums: dict[str, float]) -> dict[str, float]:
     """{"loss", "iou"}: the means of `validate`'s sums (possibly all-reduced over ranks). loss: per shape over n
     shapes; iou: over the shapes where it is defined, NaN when there are none (or no shapes at all)."""
-    return {"loss": sums["loss_sum"] / max(sums["n"], 1),
-            "iou": sums["iou_sum"] / sums["iou_n"] if sums["iou_n"] > 0 else math.nan}
+    return {
+        "loss": sums["loss_sum"] / max(sums["n"], 1),
+        "iou": sums["iou_sum"] / sums["iou_n"] if sums["iou_n"] > 0 else math.nan,
+    }
 
 
 @torch.no_grad()
 def render_predictions(
-    model: nn.Module, items: Sequence[dict[str, Any]], *, device: torch.device | str = "cpu", resolution: int = 64
+    model: nn.Module,
+    items: Sequence[dict[str, Any]],
+    *,
+    device: torch.device | str = "cpu",
+    resolution: int = 64,
 ) -> torch.Tensor:
     """A cheap picture of what the network predicts: one row per shape of
     [input image | predicted occupancy probability on the z = 0 slice | ground truth near that slice].
@@ -115,8 +130,11 @@ def render_predictions(
     for item in items:
         image = item["image"][None].float().to(device)
         prob = torch.sigmoid(model.decode(plane, model.encode(image)).float()).reshape(r, r).cpu()
-        tiles += [F.interpolate(image.cpu(), size=(r, r), mode="bilinear", align_corners=False)[0].clamp(0, 1),
-                  prob.expand(3, r, r), _ground_truth_slice(item, r).expand(3, r, r)]
+        tiles += [
+            F.interpolate(image.cpu(), size=(r, r), mode="bilinear", align_corners=False)[0].clamp(0, 1),
+            prob.expand(3, r, r),
+            _ground_truth_slice(item, r).expand(3, r, r),
+        ]
     model.train(was_training)
     return make_grid(tiles, nrow=3, padding=2, pad_value=1.0)
 
