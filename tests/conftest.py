@@ -88,12 +88,14 @@ def tiny_data(synthetic_data) -> Path:
 E2E: dict[str, set[str] | None] = {
     "test_quickstart": None,  # the quickstart pipeline
     "test_experiment": None,  # the experiment grid
+    "test_variant": None,  # train -> generate -> evaluate of one variant
     "test_demo": {  # a Gradio server, driven through gradio_client or a browser
         "test_reconstruct_endpoint_returns_meshes",
         "test_errors_are_reported_and_the_app_keeps_serving",
         "test_user_study_one_vote_per_pair",
         "test_browser_screenshot",
         "test_waves_of_requests_keep_disk_and_memory_bounded",
+        "test_compile_warms_up_before_serving",
     },
     "test_train": {  # training runs judged by their outcome, kill-and-resume, DDP
         "test_loss_falls_val_iou_rises_and_best_checkpoint_is_best",
@@ -104,6 +106,8 @@ E2E: dict[str, set[str] | None] = {
         "test_ddp_sigterm_to_one_rank_stops_every_rank_at_the_same_step",
         "test_result_does_not_depend_on_the_number_of_workers",
         "test_torch_compile_matches_eager",
+        "test_schedule_and_clipping_are_recorded_resume_bit_exactly_and_clipping_changes_the_run",
+        "test_resume_extends_a_finished_run_and_checks_the_config",
     },
     "test_evaluate": {  # train / generate / eval pipelines
         "test_generate_and_eval_untrained_end_to_end",
@@ -122,6 +126,7 @@ E2E: dict[str, set[str] | None] = {
     "test_checkpoint": {"test_invalid_checkpoint_one_line_error"},
     "test_threads": {"test_cli_sets_the_policy_before_torch_loads"},
     "test_reconstruct": {"test_keep_freed_memory"},
+    "test_mise": {"test_mise_is_model_free"},
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""
 
