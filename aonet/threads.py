@@ -46,6 +46,11 @@ WAIT_VARIABLES = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME")
 SAMPLE_INTERVAL = 0.25
 """Minimum seconds between two load samples: shorter intervals hold too few clock ticks (10 ms each)."""
 
+IDLE_FRACTION = 0.2
+"""A sample interval in which this process used less CPU than this fraction of one core was mostly a wait (a
+server between requests, a worker between jobs): it says nothing about the contention while aonet computes, so it
+only restarts the measurement and the thread count stays."""
+
 
 def cpu_count() -> int:
     """CPUs this process may run on (its affinity mask), at least 1."""
@@ -274,6 +279,9 @@ class ThreadPolicy:
         own = self._cpu_time()
         last, self._last = self._last, (now, own, busy)
         if last is None:
+            return
+        if own - last[1] < IDLE_FRACTION * (now - last[0]):
+            self._pending = None
             return
         free = free_cores(busy - last[2], own - last[1], now - last[0], self.ncpu, self._hz)
         target = threads_for(free, self.limit)

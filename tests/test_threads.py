@@ -137,16 +137,43 @@ def test_policy_down_at_once_up_after_two_samples(monkeypatch):
     assert fake.calls == [1, 3] and p.source == "auto"
 
 
+def test_an_interval_spent_waiting_does_not_change_the_count(monkeypatch):
+    """Others' work while this process waited (e.g. another benchmark worker, a server between requests) is not
+    contention with aonet's computation: only intervals in which aonet itself ran decide."""
+    fake = FakeTorch(monkeypatch, 4)
+    seq = [
+        (0, 0, 0),
+        (5, 0.1, 2000),  # 5 s: others held all 4 cores, we used 0.1 CPU s (waiting): no decision
+        (6, 1.1, 2100),  # 1 s computing, nobody else: 4 free, stays
+        (7, 2.1, 2500),  # 1 s computing beside 3 busy cores: 1 free -> 1 thread at once
+    ]
+    walls, stats, cur = iter(w for w, _, _ in seq), iter(seq), {}
+
+    def read_stat():
+        _, cur["cpu"], busy = next(stats)
+        return stat_text(busy, 10**6)
+
+    p = threads.ThreadPolicy(
+        read_stat=read_stat, clock=lambda: next(walls), cpu_time=lambda: cur["cpu"], hz=100.0
+    )
+    p.ncpu = p.limit = 4
+    assert [p.adapt({}) for _ in seq] == [4, 4, 4, 1]
+    assert fake.calls == [1]
+
+
 def test_explicit_settings_win(monkeypatch):
-    busy = iter(range(0, 10**6, 400))  # every interval: all 4 CPUs busy with other work
+    busy = iter(
+        range(0, 10**6, 400)
+    )  # every interval: all 4 CPUs busy, 1 s of it ours, 3 cores with other work
     walls = iter(range(10**6))
+    own = iter(range(10**6))
 
     def policy(n: int, env: dict[str, str]) -> tuple[threads.ThreadPolicy, FakeTorch]:
         fake = FakeTorch(monkeypatch, n)
         p = threads.ThreadPolicy(
             read_stat=lambda: stat_text(next(busy), 0),
             clock=lambda: next(walls),
-            cpu_time=lambda: 0.0,
+            cpu_time=lambda: float(next(own)),
             hz=100.0,
         )
         p.ncpu = p.limit = 4
