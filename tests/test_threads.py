@@ -112,6 +112,21 @@ class FakeTorch:
         self.n = n
 
 
+def scripted_policy(seq: list[tuple[float, float, int]]) -> threads.ThreadPolicy:
+    """A 4-CPU ThreadPolicy whose clock, own CPU time and /proc/stat busy ticks follow `seq` (one entry per sample)."""
+    walls, stats, cur = iter(w for w, _, _ in seq), iter(seq), {}
+
+    def read_stat():
+        _, cur["cpu"], busy = next(stats)
+        return stat_text(busy, 10**6)
+
+    p = threads.ThreadPolicy(
+        read_stat=read_stat, clock=lambda: next(walls), cpu_time=lambda: cur["cpu"], hz=100.0
+    )
+    p.ncpu = p.limit = 4
+    return p
+
+
 def test_policy_down_at_once_up_after_two_samples(monkeypatch):
     fake = FakeTorch(monkeypatch, 4)
     seq = [
@@ -123,16 +138,7 @@ def test_policy_down_at_once_up_after_two_samples(monkeypatch):
         (5, 5, 1000),  # 4 free: pending only
         (5.1, 5, 1000),
     ]  # 0.1 s later: too soon to sample, nothing changes
-    walls, stats, cur = iter(w for w, _, _ in seq), iter(seq), {}
-
-    def read_stat():
-        _, cur["cpu"], busy = next(stats)
-        return stat_text(busy, 10**6)
-
-    p = threads.ThreadPolicy(
-        read_stat=read_stat, clock=lambda: next(walls), cpu_time=lambda: cur["cpu"], hz=100.0
-    )
-    p.ncpu = p.limit = 4
+    p = scripted_policy(seq)
     assert [p.adapt({}) for _ in seq] == [4, 1, 1, 3, 3, 3, 3]
     assert fake.calls == [1, 3] and p.source == "auto"
 
@@ -147,16 +153,7 @@ def test_an_interval_spent_waiting_does_not_change_the_count(monkeypatch):
         (6, 1.1, 2100),  # 1 s computing, nobody else: 4 free, stays
         (7, 2.1, 2500),  # 1 s computing beside 3 busy cores: 1 free -> 1 thread at once
     ]
-    walls, stats, cur = iter(w for w, _, _ in seq), iter(seq), {}
-
-    def read_stat():
-        _, cur["cpu"], busy = next(stats)
-        return stat_text(busy, 10**6)
-
-    p = threads.ThreadPolicy(
-        read_stat=read_stat, clock=lambda: next(walls), cpu_time=lambda: cur["cpu"], hz=100.0
-    )
-    p.ncpu = p.limit = 4
+    p = scripted_policy(seq)
     assert [p.adapt({}) for _ in seq] == [4, 4, 4, 1]
     assert fake.calls == [1]
 
