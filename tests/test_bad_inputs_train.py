@@ -165,25 +165,17 @@ def _nan_run(trained: Path, out: Path) -> Path:
     return out
 
 
+def _quick_generate(run: Path, data: Path, out: Path) -> list:
+    """`aonet generate` of one shape per category at the coarsest MISE lattice."""
+    return ["generate", "--run", run, "--data", data, "--out", out, "--limit", "1"] + [
+        "--resolution0", "8", "--upsampling-steps", "0", "--no-progress",
+    ]  # fmt: skip
+
+
 def test_nan_weights_are_named_by_generate(trained, data, tmp_path, capsys):
     run = _nan_run(trained, tmp_path / "nan")
     result = run_cli(
-        [
-            "generate",
-            "--run",
-            run,
-            "--data",
-            data,
-            "--out",
-            tmp_path / "gen",
-            "--limit",
-            "1",
-            "--resolution0",
-            "8",
-            "--upsampling-steps",
-            "0",
-            "--no-progress",
-        ],
+        _quick_generate(run, data, tmp_path / "gen"),
         capsys,
     )
     assert_clean_failure(result, 2, "model.safetensors", "NaN", "decoder.fc_p.weight")
@@ -252,22 +244,7 @@ def test_an_edited_config_json_is_refused_naming_the_fields(trained, data, tmp_p
     (run / "config.json").write_text(json.dumps(cfg))
     before = tree_hash(tmp_path)
     result = run_cli(
-        [
-            "generate",
-            "--run",
-            run,
-            "--data",
-            data,
-            "--out",
-            tmp_path / "gen",
-            "--limit",
-            "1",
-            "--resolution0",
-            "8",
-            "--upsampling-steps",
-            "0",
-            "--no-progress",
-        ],
+        _quick_generate(run, data, tmp_path / "gen"),
         capsys,
     )
     assert_clean_failure(result, 2, "config.json", "train.threshold", "model.attention_form", "embedded")
