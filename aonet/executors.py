@@ -15,10 +15,12 @@ Design:
 - `LocalExecutor`: sequential, in this process (aonet's behaviour before executors existed). A signal to this
   process (KeyboardInterrupt, `Interrupted`) stops it at once, as before.
 - `PoolExecutor(slots)`: one worker process per slot (multiprocessing "spawn"; one single-worker pool per slot, so
-  a slot's dead worker breaks only its own task), at most one task per slot at a time. A CUDA slot "0" sets
-  CUDA_VISIBLE_DEVICES to that GPU in the worker before anything initialises CUDA (so "auto" there is cuda:0); a
-  "cpu" slot hides every GPU. Torch threads per worker: `aonet.threads.split_cores(len(slots))` (cores // slots,
-  at least 1), unless the user fixed a count (--threads / AONET_THREADS / OMP_NUM_THREADS win).
+  a slot's dead worker breaks only its own task; workers are kept between `map` calls until `close()`), at most one
+  task per slot at a time. A CUDA slot "0" sets CUDA_VISIBLE_DEVICES to that GPU (counted within this process's
+  own CUDA_VISIBLE_DEVICES) in the worker before anything initialises CUDA, so "auto" there is cuda:0; a "cpu" slot
+  hides every GPU. Torch threads per worker: at most cores // slots (at least 1; `aonet.threads`' limit, applied
+  at the policy's first look, as `split_cores` does), unless the user fixed a count (--threads / AONET_THREADS /
+  OMP_NUM_THREADS win).
 - `RayExecutor(address)`: `ray.init(address=address)` unless Ray is initialised already (None: a new local cluster
   on this machine, "auto": join the running one `ray start` made, "ray://host:10001": a remote one); each task is
   `ray.remote` with its `Resources` (`num_cpus`, `num_gpus`; Ray sets CUDA_VISIBLE_DEVICES and OMP_NUM_THREADS for
@@ -32,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -234,9 +237,12 @@ def _bind_slot(slot: Slot, n_slots: int, parent_visible: str | None, log_level: 
     from aonet import threads
 
     threads.configure_process()
-    threads.policy().adapt()  # the first look: an explicit count (AONET_THREADS, OMP_NUM_THREADS) stays
-    threads.split_cores(n_slots)
-    log.debug(f"pool slot {slot}: pid {os.getpid()}, {threads.policy().describe()}")
+    policy = threads.policy()
+    if "torch" in sys.modules:  # `split_cores` (an explicit count stays), after the policy's first look
+        policy.adapt()
+        threads.split_cores(n_slots)
+    else:  # the same cap without loading torch here: the policy applies it at its first look (explicit wins)
+        policy.limit = min(policy.limit, max(1, threads.cpu_count() // n_slots))
 
 
 def _check_cuda_slots(slots: list[Slot]) -> None:

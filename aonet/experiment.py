@@ -13,8 +13,10 @@ variant feed the ablation table. Writes, under `out_dir`:
     table2.{md,csv}  category x variant, with the selected variant per category
     table3.{md,csv}  ablations (extra variants, all-class models) against the published ablation numbers
     ensemble.json    manifest {categories: {name: run_dir}} for `aonet.reconstruct` (add a router for >1 class)
-    experiment.json  everything above as data
-Interrupted experiments resume where they stopped (training resumes from its latest checkpoint).
+    experiment.json  everything above as data, and the cell counts ("progress", also while running)
+Interrupted experiments resume where they stopped (training resumes from its latest checkpoint). Cells are
+independent tasks run by an `aonet.executors` executor: in this process one after another (the default), one per
+GPU in a process pool (`--gpus`), or on a Ray cluster (`--executor ray`); the tables do not depend on which.
 """
 
 from __future__ import annotations
@@ -25,9 +27,10 @@ import logging
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from aonet.errors import AonetError
+from aonet.executors import Executor, Progress, Resources
 
 if TYPE_CHECKING:
     from aonet.extract import ExtractOptions
@@ -98,8 +101,9 @@ def run_cell(
 
     name = _cell_name(category, variant)
     cell_file = out_dir / "cells" / f"{name}.json"
-    if cell_file.is_file():
-        return json.loads(cell_file.read_text())
+    cached = _cached_cell(out_dir, name)
+    if cached is not None:
+        return cached
     cfg = apply_overrides(get_config(f"{preset}+{variant}"), overrides)
     cfg.data.root = str(data_root)
     cfg.data.categories = tuple(train_categories)
@@ -131,6 +135,91 @@ def run_cell(
     return result
 
 
+def _cached_cell(out_dir: Path, name: str) -> dict[str, Any] | None:
+    """A finished cell's results (cells/<cell>.json), or None."""
+    cell_file = out_dir / "cells" / f"{name}.json"
+    return json.loads(cell_file.read_text()) if cell_file.is_file() else None
+
+
+def run_cell_task(spec: dict[str, Any]) -> dict[str, Any]:
+    """`run_cell(**spec)`: the task an executor runs for one cell (module-level, so workers import it)."""
+    return run_cell(**spec)
+
+
+def cell_resources(executor: Executor, device: str) -> Resources:
+    """What a cell asks of a Ray cluster: one GPU (and one CPU) when the cluster has GPUs and the cells' device
+    (`train.device`) may use one, otherwise one CPU (Ray then sets OMP_NUM_THREADS=1: one cell per core). The
+    local executor and the pool ignore it (a pool runs one cell per slot)."""
+    gpus = getattr(executor, "cluster_gpus", lambda: 0.0)()
+    if gpus > 0 and device.split(":")[0] in ("auto", "cuda"):
+        return Resources(cpus=1.0, gpus=1.0)
+    return Resources(cpus=1.0)
+
+
+def _write_progress(out: Path, executor: Executor, cached: int, progress: Progress) -> dict[str, Any]:
+    """Log the cell counts and record them in experiment.json (atomically; other keys of an earlier run kept)."""
+    from aonet.fileio import atomic_write_json
+
+    counts = {
+        "executor": executor.name,
+        "total": cached + progress.total,
+        "done": cached + progress.done,
+        "running": progress.running,
+        "failed": progress.failed,
+        "cached": cached,
+    }
+    log.info(
+        f"experiment ({executor.name}): cells {counts['done']}/{counts['total']} done "
+        f"({cached} cached), {progress.running} running, {progress.failed} failed"
+    )
+    path = out / "experiment.json"
+    try:
+        previous = json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, ValueError, UnicodeDecodeError):
+        previous = {}
+    atomic_write_json(path, {**(previous if isinstance(previous, dict) else {}), "progress": counts})
+    return counts
+
+
+def _run_cells(
+    out: Path, specs: list[dict[str, Any]], executor: Executor, resources: Resources | None
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Every cell's results in `specs` order: finished cells read from cells/, the others run by `executor`
+    (progress bars only in-process); the final progress counts. Raises the executor's AonetError naming the
+    cells that failed (after the others finished)."""
+    names = [_cell_name(spec["category"], spec["variant"]) for spec in specs]
+    results = [_cached_cell(out, name) for name in names]
+    todo = [i for i, r in enumerate(results) if r is None]
+    if executor.name != "local":
+        specs = [{**spec, "progress": False} for spec in specs]
+    if resources is None:
+        device = _train_device(specs[0]) if specs else "cpu"
+        resources = cell_resources(executor, device)
+    final: dict[str, Any] = {}
+
+    def report(progress: Progress) -> None:
+        final.update(_write_progress(out, executor, len(specs) - len(todo), progress))
+
+    report(Progress(total=len(todo)))
+    ran = executor.map(
+        run_cell_task,
+        [specs[i] for i in todo],
+        resources=resources,
+        labels=[names[i] for i in todo],
+        on_progress=report,
+    )
+    for i, result in zip(todo, ran, strict=True):
+        results[i] = result
+    return results, final
+
+
+def _train_device(spec: dict[str, Any]) -> str:
+    """The cells' train.device (their preset with the overrides)."""
+    from aonet.config import apply_overrides, get_config
+
+    return apply_overrides(get_config(spec["preset"]), spec["overrides"]).train.device
+
+
 def run_experiment(
     data_root: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -146,6 +235,8 @@ def run_experiment(
     limit: int | None = None,
     router: str | os.PathLike | None = None,
     progress: bool = True,
+    executor: Executor | Literal["local", "ray"] = "local",
+    resources: Resources | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) the grid and write the tables and the ensemble manifest (layout in the module docstring).
 
@@ -161,9 +252,22 @@ def run_experiment(
         generate_options: `aonet.extract.ExtractOptions` (default: ONet's, fp32).
         limit: test shapes per category (None = all).
         router: a trained router run folder to put in the manifest (needed by the reconstructor for >1 class).
+        executor: runs the cells (`aonet.executors`): "local" (one after another in this process, the default),
+            "ray" (a new local Ray cluster, shut down after), or an executor the caller made and closes
+            (`make_executor(...)`: a Ray cluster to join, a GPU pool). Every executor gives the same cells, tables
+            and ensemble.json; finished cells are read from cells/ and not dispatched again.
+        resources: what each cell asks of a Ray cluster (default `cell_resources`: one GPU per cell on a GPU
+            cluster, else one CPU).
+
+    Progress: the cell counts (done / running / failed, "cached" = finished before this call) are logged and
+    written to experiment.json's "progress" whenever they change, while the grid runs.
 
     Returns:
-        {"cells": [...], "selected": {category: variant}, "ensemble": {...}, "tables": {...paths}}.
+        {"cells": [...], "selected": {category: variant}, "ensemble": {...}, "tables": {...paths},
+        "progress": {...}}.
+
+    Raises:
+        AonetError: bad arguments; cells that failed (after every other cell finished; named in the message).
     """
     from aonet.config import VARIANTS
     from aonet.data import ShapeNetDataset
@@ -175,6 +279,10 @@ def run_experiment(
             raise AonetError(f"unknown variant {v!r}; choose from {', '.join(VARIANTS)}")
     if not variants:
         raise AonetError("no variants to compare")
+    from aonet.config import apply_overrides, get_config
+
+    for v in (*variants, *extra_variants):  # bad overrides are refused here, before any cell is dispatched
+        apply_overrides(get_config(f"{preset}+{v}"), overrides)
     probe = ShapeNetDataset(data_root, "test", list(categories) if categories else None, n_points=1)
     synsets = probe.categories
     names = probe.category_names
@@ -189,30 +297,25 @@ def run_experiment(
         limit=limit,
         progress=progress,
     )
-    cells = []
-    for synset in synsets:
-        for variant in (*variants, *extra_variants):
-            cells.append(
-                run_cell(
-                    category=names[synset],
-                    train_categories=[synset],
-                    eval_categories=[synset],
-                    variant=variant,
-                    **common,
-                )
-            )
-    all_cells = []
+    specs = [
+        dict(category=names[synset], train_categories=[synset], eval_categories=[synset], variant=variant)
+        for synset in synsets
+        for variant in (*variants, *extra_variants)
+    ]
+    n_grid = len(specs)
     if all_class:
         for variant in variants if "attn1234" not in extra_variants else (*variants, "attn1234"):
-            all_cells.append(
-                run_cell(
-                    category="all",
-                    train_categories=synsets,
-                    eval_categories=synsets,
-                    variant=variant,
-                    **common,
-                )
+            specs.append(
+                dict(category="all", train_categories=synsets, eval_categories=synsets, variant=variant)
             )
+    if isinstance(executor, str):
+        from aonet.executors import make_executor
+
+        with make_executor(executor) as made:  # type: ignore[arg-type]
+            finished, progress_counts = _run_cells(out, [{**common, **s} for s in specs], made, resources)
+    else:
+        finished, progress_counts = _run_cells(out, [{**common, **s} for s in specs], executor, resources)
+    cells, all_cells = finished[:n_grid], finished[n_grid:]
 
     # ---- selection on validation, per category
     selected: dict[str, dict[str, Any]] = {}
@@ -240,6 +343,7 @@ def run_experiment(
         "selected": {names[s]: c["variant"] for s, c in selected.items()},
         "ensemble": str(manifest),
         "tables": tables,
+        "progress": progress_counts,
     }
     from aonet.fileio import atomic_write_json
 

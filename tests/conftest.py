@@ -127,6 +127,13 @@ E2E: dict[str, set[str] | None] = {
     "test_threads": {"test_cli_sets_the_policy_before_torch_loads"},
     "test_reconstruct": {"test_keep_freed_memory"},
     "test_mise": {"test_mise_is_model_free"},
+    "test_executors": {  # worker processes: a process pool, a local Ray cluster, the grid through them
+        "test_pool_equals_local_and_retries_a_killed_worker",
+        "test_ray_equals_local_names_failures_and_retries_a_killed_worker",
+        "test_ray_grid_gives_the_local_tables",
+        "test_worker_killed_mid_cell_is_retried_resumes_and_gives_the_local_result",
+        "test_gpus_pool_runs_cells_at_once_with_the_sequential_results",
+    },
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""
 

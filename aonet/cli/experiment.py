@@ -33,6 +33,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=positive_int, help="test shapes per category")
     p.add_argument("--router", help="trained router run to put in the ensemble manifest")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--executor",
+        choices=["local", "ray"],
+        default="local",
+        help="who runs the cells: local = one after another in this process (default); ray = Ray tasks, one "
+        "GPU per training cell on a GPU cluster, else one CPU (needs pip install 'aonet[cluster]')",
+    )
+    p.add_argument(
+        "--address",
+        help="with --executor ray: the cluster to join ('auto' = the one `ray start` runs here, or "
+        "ray://HOST:10001); default: a new local cluster, shut down at the end",
+    )
+    p.add_argument(
+        "--gpus",
+        type=gpu_slots,
+        metavar="0,1,...",
+        help="a process pool on this machine, one cell per listed GPU at a time (no Ray); 'cpu' entries are "
+        "CPU slots (e.g. cpu,cpu). Not with --executor ray (Ray assigns GPUs itself)",
+    )
     add_extract(p, bf16=False)
     p.set_defaults(func=run_experiment_cmd)
 
@@ -55,10 +74,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_quickstart_cmd)
 
 
+def gpu_slots(text: str) -> list[str]:
+    """argparse type of --gpus: CUDA device indices and/or 'cpu', comma-separated (`aonet.executors.parse_slots`)."""
+    from aonet.errors import AonetError
+    from aonet.executors import parse_slots
+
+    try:
+        return parse_slots(text)
+    except AonetError:
+        raise argparse.ArgumentTypeError(
+            f"expected CUDA device indices or 'cpu', comma-separated (e.g. 0,1,2,3 or cpu,cpu), got {text!r}"
+        ) from None
+
+
 def run_experiment_cmd(args: argparse.Namespace) -> int:
+    from aonet.executors import make_executor
+
+    with make_executor(args.executor, address=args.address, gpus=args.gpus) as executor:
+        result = _run(args, executor)
+    print(f"selected variants: {result['selected']}")
+    print(f"tables: {', '.join(t['md'] for t in result['tables'].values())}")
+    print(f"ensemble manifest: {result['ensemble']}")
+    return 0
+
+
+def _run(args: argparse.Namespace, executor) -> dict:
     from aonet.experiment import run_experiment
 
-    result = run_experiment(
+    return run_experiment(
         args.data,
         args.out,
         categories=args.categories,
@@ -72,11 +115,8 @@ def run_experiment_cmd(args: argparse.Namespace) -> int:
         router=args.router,
         generate_options=extract_options(args),
         progress=not args.no_progress,
+        executor=executor,
     )
-    print(f"selected variants: {result['selected']}")
-    print(f"tables: {', '.join(t['md'] for t in result['tables'].values())}")
-    print(f"ensemble manifest: {result['ensemble']}")
-    return 0
 
 
 def run_quickstart_cmd(args: argparse.Namespace) -> int:
