@@ -41,6 +41,23 @@ def record_then_square(item: tuple[str, int]) -> int:
     return square_unless_three(x)
 
 
+def count_then_square(item: tuple[str, int]) -> int:
+    """Appends a line per attempt to attempts_<x>, then squares (3 raises; 2 raises Interrupted the first time, as
+    a trainer stopped by SIGTERM does after saving its checkpoint)."""
+    from aonet.errors import Interrupted
+
+    folder, x = item
+    with Path(folder, f"attempts_{x}").open("a") as f:
+        f.write(f"{os.getpid()}\n")
+    if x == 2 and len(Path(folder, "attempts_2").read_text().split()) == 1:
+        raise Interrupted("stopped by SIGTERM", 143)
+    return square_unless_three(x)
+
+
+def _attempts(folder: Path) -> dict[int, int]:
+    return {int(p.name.split("_")[1]): len(p.read_text().split()) for p in folder.glob("attempts_*")}
+
+
 def die_once_then_square(item: tuple[str, int]) -> tuple[int, int]:
     """The first attempt at an item SIGKILLs its own worker process (a system failure); a retry returns x*x."""
     folder, x = item
@@ -105,7 +122,8 @@ def test_pool_equals_local_and_retries_a_killed_worker(tmp_path):
             square_unless_three, [5, 1, 4, 2]
         )
         with pytest.raises(AonetError, match=r"1 of 4 tasks failed: task 3 .*three is refused"):
-            pool.map(square_unless_three, range(4))
+            pool.map(count_then_square, items)
+        assert _attempts(tmp_path) == {0: 1, 1: 1, 2: 2, 3: 1}  # Interrupted retried, an exception not
         results = pool.map(die_once_then_square, items)
     assert [r[0] for r in results] == [0, 1, 4, 9]
     for x in range(4):  # each item ran again in a fresh worker: not the pid that died
@@ -141,7 +159,10 @@ def test_ray_equals_local_names_failures_and_retries_a_killed_worker(ray_cluster
     with pytest.raises(
         AonetError, match=r"1 of 4 tasks failed: task 3 \(first error, task 3: ValueError: three"
     ):
-        ray_executor.map(square_unless_three, range(4), resources=Resources(cpus=0.5))
+        ray_executor.map(
+            count_then_square, [(str(tmp_path), x) for x in range(4)], resources=Resources(cpus=0.5)
+        )
+    assert _attempts(tmp_path) == {0: 1, 1: 1, 2: 2, 3: 1}  # Interrupted retried, an exception not
     results = ray_executor.map(die_once_then_square, [(str(tmp_path), x) for x in range(2)])
     assert [r[0] for r in results] == [0, 1]
     assert all(results[x][1] != int((tmp_path / f"died_{x}").read_text()) for x in range(2))
@@ -149,6 +170,21 @@ def test_ray_equals_local_names_failures_and_retries_a_killed_worker(ray_cluster
     import ray
 
     assert ray.is_initialized()
+
+
+def test_cells_ask_a_gpu_cluster_for_one_gpu_each():
+    from aonet.experiment import cell_resources
+
+    class GpuCluster:
+        name = "ray"
+
+        def cluster_gpus(self) -> float:
+            return 8.0
+
+    assert cell_resources(GpuCluster(), "auto") == Resources(cpus=1.0, gpus=1.0)
+    assert cell_resources(GpuCluster(), "cuda:0") == Resources(cpus=1.0, gpus=1.0)
+    assert cell_resources(GpuCluster(), "cpu") == Resources(cpus=1.0, gpus=0.0)
+    assert cell_resources(LocalExecutor(), "auto") == Resources(cpus=1.0, gpus=0.0)
 
 
 # ------------------------------------------------------------------------------------------------ the grid
@@ -280,12 +316,14 @@ def test_worker_killed_mid_cell_is_retried_resumes_and_gives_the_local_result(
     hooks = tmp_path / "hooks"
     hooks.mkdir()
     pid_file = hooks / "pid"
+    during: dict = {}  # experiment.json while the cell is paused
 
     def kill_when_paused() -> None:
         deadline = time.monotonic() + 300
         while not pid_file.exists() and time.monotonic() < deadline:
             time.sleep(0.05)
         if pid_file.exists():
+            during.update(json.loads((tmp_path / "exp" / "experiment.json").read_text()))
             os.kill(int(pid_file.read_text()), signal.SIGKILL)
 
     killer = threading.Thread(target=kill_when_paused, daemon=True)
@@ -308,6 +346,14 @@ def test_worker_killed_mid_cell_is_retried_resumes_and_gives_the_local_result(
     )
     killer.join(timeout=10)
     assert pid_file.exists(), "the worker never reached the pause"
+    assert during["progress"] == {
+        "executor": "ray",
+        "total": 1,
+        "done": 0,
+        "running": 1,
+        "failed": 0,
+        "cached": 0,
+    }
     assert (hooks / "resumed_at").read_text() == str(PAUSE_AT)  # resumed from its step-4 checkpoint
     (cell,) = result["cells"]
     reference = _numbers(local_grid)["cells"]["chair__none"]
