@@ -8,20 +8,39 @@ mean over categories of the category means of d (ONet's "mean" row, as `aonet.ev
 bootstrap resamples shapes within each category (stratified) and the permutation test flips the sign of each
 d_i (exchangeable under "no difference"). Both are conditional on the two trained models: they measure
 test-set sampling error, not the spread between training runs with other seeds. Pairs with a NaN on either
-side (IoU of a shape empty in both prediction and GT, undefined) are dropped.
+side (IoU of a shape empty in both prediction and GT, undefined) are dropped. `compare_evaluations` applies it
+to two `aonet eval` folders (`aonet compare EVAL_A EVAL_B`).
 """
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from aonet.errors import AonetError
 
-__all__ = ["PairedDifference", "paired_difference", "paired_rows"]
+__all__ = [
+    "COMPARED_METRICS",
+    "PairedDifference",
+    "compare_evaluations",
+    "compare_rows",
+    "evaluation_rows",
+    "format_comparison",
+    "paired_difference",
+    "paired_rows",
+]
+
+COMPARED_METRICS = (("iou", "IoU ↑"), ("chamfer_l1_x10", "Chamfer-L1 ×10 ↓"), ("normal_consistency", "NC ↑"),
+                    ("fscore", "F@1% ↑"))  # fmt: skip
+"""(per_shape.csv column, label) of the metrics `compare_rows` compares by default."""
+SETTINGS_COMPARED = ("data", "split", "n_samples", "fscore_threshold")
+"""eval_settings.json entries two compared evaluations must share (the seed may differ)."""
 
 
 @dataclass(frozen=True)
@@ -153,3 +172,132 @@ def paired_rows(
     except KeyError:
         raise AonetError(f"paired comparison: rows have no {metric!r} column") from None
     return a, b, [k[0] for k in keys]
+
+
+def _stratified_mean(values: np.ndarray, strata: Sequence[Any]) -> float:
+    """Mean over strata (sorted) of the stratum means of finite `values` (as `paired_difference`'s statistic)."""
+    labels = np.asarray(strata)
+    means = [values[(labels == s) & ~np.isnan(values)] for s in sorted(set(labels.tolist()))]
+    return float(np.mean([m.mean() for m in means if len(m)])) if any(len(m) for m in means) else float("nan")
+
+
+def compare_rows(
+    rows_a: Sequence[dict[str, Any]],
+    rows_b: Sequence[dict[str, Any]],
+    *,
+    metrics: Sequence[str] = tuple(m for m, _ in COMPARED_METRICS),
+    n_resamples: int = 10_000,
+    seed: int = 0,
+) -> dict[str, dict[str, Any]]:
+    """Paired differences a - b of two evaluations' per-shape rows, per metric, stratified by category.
+
+    Returns:
+        {metric: {"a": mean of a, "b": mean of b (both: mean of category means over the pairs compared, so
+        that a - b = "mean"), **PairedDifference.as_dict()}}.
+
+    Raises:
+        AonetError: the rows cover different shapes, lack a metric, or no pair has finite scores.
+    """
+    result = {}
+    for metric in metrics:
+        a, b, strata = paired_rows(rows_a, rows_b, metric)
+        diff = paired_difference(a, b, strata, n_resamples=n_resamples, seed=seed)
+        keep = ~(np.isnan(a) | np.isnan(b))
+        kept = [s for s, k in zip(strata, keep, strict=True) if k]
+        result[metric] = {
+            "a": _stratified_mean(a[keep], kept),
+            "b": _stratified_mean(b[keep], kept),
+            **diff.as_dict(),
+        }
+    return result
+
+
+def evaluation_rows(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The per-shape rows of an `aonet eval` output folder (or of its per_shape.csv itself).
+
+    Raises:
+        AonetError: no such path, no per_shape.csv in it, or no scored shape.
+    """
+    from aonet.evalrows import CSV_NAME, read_rows
+
+    p = Path(path)
+    if not p.exists():
+        raise AonetError(f"{p}: no such evaluation folder")
+    csv_path = p / CSV_NAME if p.is_dir() else p
+    if not csv_path.is_file():
+        raise AonetError(f"{p}: not an evaluation folder (no {CSV_NAME}; made by `aonet eval`)")
+    rows = read_rows(csv_path)
+    if not rows:
+        raise AonetError(f"{csv_path}: no scored shapes")
+    return rows
+
+
+def _settings(path: Path) -> dict[str, Any] | None:
+    from aonet.evalrows import SETTINGS_NAME
+
+    folder = path if path.is_dir() else path.parent
+    try:
+        recorded = json.loads((folder / SETTINGS_NAME).read_text())
+    except (OSError, ValueError):
+        return None
+    return recorded if isinstance(recorded, dict) else None
+
+
+def compare_evaluations(
+    eval_a: str | os.PathLike, eval_b: str | os.PathLike, *, n_resamples: int = 10_000, seed: int = 0
+) -> dict[str, Any]:
+    """Paired comparison of two `aonet eval` folders over the shapes both scored (`compare_rows`).
+
+    The two must cover the same shapes and have been scored with the same data, split, n_samples and F-score
+    distance (from their eval_settings.json, where both have one): other numbers would not be comparable.
+
+    Returns:
+        {"a": path, "b": path, "n_shapes": int, "n_categories": int, "metrics": `compare_rows` result}.
+
+    Raises:
+        AonetError: a folder without rows, different shape sets, different evaluation settings.
+    """
+    rows_a, rows_b = evaluation_rows(eval_a), evaluation_rows(eval_b)
+    settings_a, settings_b = _settings(Path(eval_a)), _settings(Path(eval_b))
+    if settings_a is not None and settings_b is not None:
+        differ = [k for k in SETTINGS_COMPARED if settings_a.get(k) != settings_b.get(k)]
+        if differ:
+            k = differ[0]
+            raise AonetError(
+                f"{eval_a} and {eval_b} were scored with other settings ({k}: {settings_a.get(k)!r} vs "
+                f"{settings_b.get(k)!r}); score both with the same `aonet eval` options"
+            )
+    metrics = compare_rows(rows_a, rows_b, n_resamples=n_resamples, seed=seed)
+    return {
+        "a": str(eval_a),
+        "b": str(eval_b),
+        "n_shapes": len(rows_a),
+        "n_categories": len({str(r["synset"]) for r in rows_a}),
+        "metrics": metrics,
+    }
+
+
+def format_comparison(result: dict[str, Any], *, label_a: str = "A", label_b: str = "B") -> str:
+    """Markdown table of a `compare_evaluations` result: per metric the two means, a - b [interval], p."""
+    labels = dict(COMPARED_METRICS)
+    first = next(iter(result["metrics"].values()))
+    confidence = int(round(100 * first["confidence"]))
+    lines = [
+        f"A = {result['a']}, B = {result['b']}: {result['n_shapes']} shapes in {result['n_categories']} categories",
+        "",
+        f"| metric | {label_a} | {label_b} | {label_a} − {label_b} [{confidence}%] | p | pairs |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for metric, r in result["metrics"].items():
+        lines.append(
+            f"| {labels.get(metric, metric)} | {r['a']:.4f} | {r['b']:.4f} | {r['mean']:+.4f} "
+            f"[{r['ci'][0]:+.4f}, {r['ci'][1]:+.4f}] | {r['p_value']:.3g} | {r['n']} |"
+        )
+    lines += [
+        "",
+        'Means are over categories of the category means (ONet\'s "mean" row) of the pairs compared; the '
+        f"difference's interval is a {confidence}% bootstrap resampling shapes within each category "
+        f"({first['n_resamples']} resamples), p a two-sided sign-flip permutation test. Shape pairs with an "
+        "undefined (NaN) score on either side are left out. Chamfer: lower is better.",
+    ]
+    return "\n".join(lines) + "\n"

@@ -13,6 +13,8 @@ variant feed the ablation table. Writes, under `out_dir`:
     table2.{md,csv}  category x variant, with the selected variant per category
     table3.{md,csv}  ablations (extra variants, all-class models) against the published ablation numbers
     ensemble.json    manifest {categories: {name: run_dir}} for `aonet.reconstruct` (add a router for >1 class)
+    baselines.{md,csv}  with `baselines`: paired differences against retrieval / oracle NN (`aonet.baselines`),
+                     whose cells (cells/<category>__retrieval.json, ...) are also rows of Tables II and III
     experiment.json  everything above as data
 Interrupted experiments resume where they stopped (training resumes from its latest checkpoint).
 """
@@ -144,6 +146,8 @@ def run_experiment(
     max_steps: int | None = None,
     generate_options: ExtractOptions | None = None,
     limit: int | None = None,
+    baselines: Sequence[str] = (),
+    retrieval_encoder: str | None = None,
     router: str | os.PathLike | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -160,6 +164,9 @@ def run_experiment(
         max_steps: override train.max_steps of every run.
         generate_options: `aonet.extract.ExtractOptions` (default: ONet's, fp32).
         limit: test shapes per category (None = all).
+        baselines: baseline kinds of `aonet.baselines` ("retrieval", "oracle"; "retrieval" with a `router` adds
+            "retrieval-router"), scored on the same test shapes after the cells; rows of Tables II-III, never
+            selected. retrieval_encoder: the variant whose encoder retrieval uses (default: none).
         router: a trained router run folder to put in the manifest (needed by the reconstructor for >1 class).
 
     Returns:
@@ -175,6 +182,11 @@ def run_experiment(
             raise AonetError(f"unknown variant {v!r}; choose from {', '.join(VARIANTS)}")
     if not variants:
         raise AonetError("no variants to compare")
+    from aonet.baselines import check_baselines
+
+    baselines = check_baselines(
+        baselines, router=router, variants=(*variants, *extra_variants), retrieval_encoder=retrieval_encoder
+    )
     probe = ShapeNetDataset(data_root, "test", list(categories) if categories else None, n_points=1)
     synsets = probe.categories
     names = probe.category_names
@@ -220,6 +232,12 @@ def run_experiment(
         options = [c for c in cells if c["category"] == names[synset] and c["variant"] in variants]
         best = max(options, key=lambda c: c["val_iou"] if c["val_iou"] == c["val_iou"] else -1.0)
         selected[synset] = best
+    from aonet.baselines import run_baselines
+
+    baseline_cells = run_baselines(
+        out, data_root, synsets, names, baselines=baselines, cells=cells, all_cells=all_cells, selected=selected,
+        router=router, retrieval_encoder=retrieval_encoder, limit=limit, progress=progress,
+    )  # fmt: skip
     from aonet.ensemble import write_manifest
 
     manifest = write_manifest(
@@ -231,13 +249,23 @@ def run_experiment(
     published = read_published()
     tables = {
         "table1": _write_table1(out, synsets, names, selected, published),
-        "table2": _write_table2(out, synsets, names, cells, variants, selected, published),
-        "table3": _write_table3(out, synsets, names, cells, all_cells, selected, extra_variants),
+        "table2": _write_table2(out, synsets, names, cells, variants, selected, published, baseline_cells),
+        "table3": _write_table3(
+            out, synsets, names, cells, all_cells, selected, extra_variants, baseline_cells
+        ),
     }
+    if baseline_cells:
+        from aonet.baselines import write_paired_table
+
+        tables["baselines"] = write_paired_table(
+            out, synsets, names, cells=cells, all_cells=all_cells, selected=selected,
+            baseline_cells=baseline_cells, variants=variants,
+        )  # fmt: skip
     result = {
         "cells": cells,
         "all_class": all_cells,
         "selected": {names[s]: c["variant"] for s, c in selected.items()},
+        "baselines": baseline_cells,
         "ensemble": str(manifest),
         "tables": tables,
     }
@@ -294,6 +322,13 @@ _UNITS = (
     "Ours: IoU of the extracted mesh on the GT occupancy points; Chamfer-L1 ×10 (ONet's table unit: "
     "10 × mean nearest-neighbour distance, normalised frame with longest bbox side 1); NC = normal "
     "consistency; F@1% = F-score at 1% of the unit cube side. Cells: mean [95% bootstrap interval]."
+)
+
+
+_BASELINE_NOTE = (
+    "Baselines (labelled, never selected; `aonet.baselines`): retrieval = the mesh of the training shape whose "
+    "image is nearest in a fixed encoder's code space; oracle NN = the training shape of best IoU against each "
+    "test shape's GT (an upper bound for any retrieval); same test shapes; paired differences in baselines.md."
 )
 
 
@@ -367,7 +402,11 @@ def _write_table1(out, synsets, names, selected, published) -> dict[str, str]:
     )
 
 
-def _write_table2(out, synsets, names, cells, variants, selected, published) -> dict[str, str]:
+def _write_table2(
+    out, synsets, names, cells, variants, selected, published, baseline_cells=()
+) -> dict[str, str]:
+    from aonet.baselines import table2_mean_rows, table2_rows
+
     pub = {(r["method"], r["category"]): r for r in published if r["source"] == "paper Table II"}
     header = [
         "category",
@@ -398,6 +437,8 @@ def _write_table2(out, synsets, names, cells, variants, selected, published) -> 
                 + [est.get(k, {}).get("ci") for k in METRIC_KEYS]
                 + [p["iou"] if p else None]
             )
+        extra, extra_csv = table2_rows(baseline_cells, s, names[s])
+        rows, csv_rows = rows + extra, csv_rows + extra_csv
     for v in variants:
         vals = [
             c["test"].get(s, {}).get("iou", {}).get("mean", float("nan"))
@@ -409,7 +450,10 @@ def _write_table2(out, synsets, names, cells, variants, selected, published) -> 
         rows.append(
             ["**mean**", v, "", f"{_mean(vals):.3f}", "", "", "", f"{float(p['iou']):.3f}" if p else "–"]
         )
+    rows += table2_mean_rows(baseline_cells, synsets, names)
     notes = ["✓ = chosen for the ensemble by the validation IoU (never by test).", _UNITS]
+    if baseline_cells:
+        notes.insert(1, _BASELINE_NOTE)
     csv_header = [
         "category",
         "variant",
@@ -424,7 +468,11 @@ def _write_table2(out, synsets, names, cells, variants, selected, published) -> 
     )
 
 
-def _write_table3(out, synsets, names, cells, all_cells, selected, extra_variants) -> dict[str, str]:
+def _write_table3(
+    out, synsets, names, cells, all_cells, selected, extra_variants, baseline_cells=()
+) -> dict[str, str]:
+    from aonet.baselines import table3_rows
+
     header = [
         "model",
         "mean IoU",
@@ -462,11 +510,15 @@ def _write_table3(out, synsets, names, cells, all_cells, selected, extra_variant
             [c["test"].get(s, {}) for s in synsets],
             PUBLISHED_ABLATIONS.get(f"all-class {c['variant']}"),
         )
+    for label, ests in table3_rows(baseline_cells, synsets, names):
+        add(label, ests, None)
     notes = [
         "Means are unweighted over categories. Published: Salvi et al. Table III (ensemble: Table I), "
         "real ShapeNet, not re-run.",
         _UNITS,
     ]
+    if baseline_cells:
+        notes.insert(1, _BASELINE_NOTE)
     return _write(
         out,
         "table3",

@@ -39,6 +39,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "ImageEmbedder",
     "embed_shapes",
+    "embedder_from_spec",
     "list_shapes",
     "model_embedder",
     "nearest_embeddings",
@@ -103,6 +104,31 @@ def router_embedder(router_dir: str | os.PathLike, device: str | torch.device | 
         return torch.flatten(net.features.avgpool(maps), 1).float().cpu()
 
     return ImageEmbedder(embed, router.img_size, f"router features of {router_dir}")
+
+
+EMBEDDER_KINDS = {"model": "model.safetensors", "router": "router.json"}
+"""`embedder_from_spec` kinds and the file that marks a folder of that kind."""
+
+
+def embedder_from_spec(spec: str, device: str | torch.device | None = None) -> ImageEmbedder:
+    """The embedder a "KIND:FOLDER" string names: "model:RUN" (`model_embedder` of a trained run) or
+    "router:ROUTER" (`router_embedder` of a `train-router` folder).
+
+    Raises:
+        AonetError: an unknown kind, a missing folder, or a folder that is not a run / router of that kind.
+    """
+    kind, sep, folder = spec.partition(":")
+    if not sep or kind not in EMBEDDER_KINDS or not folder:
+        raise AonetError(f"--embedder {spec!r}: expected model:RUN (a trained run) or router:ROUTER")
+    path = Path(folder)
+    if not path.is_dir():
+        raise AonetError(f"--embedder {spec!r}: {path}: no such folder")
+    if not (path / EMBEDDER_KINDS[kind]).is_file():
+        made_by = "`aonet train`" if kind == "model" else "`aonet train-router`"
+        raise AonetError(
+            f"--embedder {spec!r}: {path} is not a {kind} folder (no {EMBEDDER_KINDS[kind]}; made by {made_by})"
+        )
+    return model_embedder(path, device) if kind == "model" else router_embedder(path, device)
 
 
 def list_shapes(
@@ -296,6 +322,7 @@ def retrieve(
     limit: int | None = None,
     resolution: int = 32,
     batch_size: int = 64,
+    train_root: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """Retrieval baseline: each test image's prediction is the mesh of the training shape of its nearest image.
 
@@ -311,26 +338,29 @@ def retrieve(
         split / categories / limit: the test shapes (as `aonet.generate`). train_split / train_categories:
             the pool searched (default: the test categories; all-class retrieval crosses categories).
         resolution: grid of `occupancy_mesh` for shapes without model.off.
+        train_root: dataset holding the training pool (default: `data_root`).
 
     Returns:
         {"pairs": [(test (synset, model), retrieved (synset, model))], "similarity": [...], "embedder", ...};
         also written to out/retrieval.json, with one row per test shape in out/retrieval.csv.
     """
     out, root = Path(out_dir), Path(data_root)
+    pool_root = root if train_root is None else Path(train_root)
     tests = list_shapes(root, split, categories, limit)
-    pool = list_shapes(root, train_split, categories if train_categories is None else train_categories)
-    keys, owner = embed_shapes(embedder, root, pool, views=views, batch_size=batch_size)
+    pool = list_shapes(pool_root, train_split, categories if train_categories is None else train_categories)
+    keys, owner = embed_shapes(embedder, pool_root, pool, views=views, batch_size=batch_size)
     queries, _ = embed_shapes(embedder, root, tests, views=0, batch_size=batch_size)
     index, similarity = nearest_embeddings(queries, keys)
     pairs = [(t, pool[owner[i]]) for t, i in zip(tests, index, strict=True)]
     out.mkdir(parents=True, exist_ok=True)
-    _write_predictions(out, pairs, root, resolution)
+    _write_predictions(out, pairs, pool_root, resolution)
     _write_csv(
         out / "retrieval.csv",
         ("synset", "model", "train_synset", "train_model", "train_view_row", "cosine"),
         [(*t, *r, int(i), float(s)) for (t, r), i, s in zip(pairs, index, similarity, strict=True)],
     )
-    result = {"embedder": embedder.name, "data": str(root), "split": split, "train_split": train_split,
+    result = {"embedder": embedder.name, "data": str(root), "train_data": str(pool_root), "split": split,
+              "train_split": train_split,
               "views": views, "n_test": len(tests), "n_train_shapes": len(pool), "n_train_images": len(keys),
               "pairs": pairs, "similarity": [float(s) for s in similarity]}  # fmt: skip
     atomic_write_json(out / "retrieval.json", result)
@@ -407,6 +437,7 @@ def oracle_nn(
     grid: int = 32,
     resolution: int = 32,
     cache: int = 256,
+    train_root: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """Oracle nearest neighbour: for each test shape, the training shape with the best IoU against its GT.
 
@@ -421,6 +452,7 @@ def oracle_nn(
     Args:
         data_root / out_dir / split / train_split / categories / train_categories / limit / resolution: as
             `retrieve`. include: {test shape: training shape} always scored. cache: parsed candidate meshes kept.
+        train_root: dataset holding the training pool (default: `data_root`).
 
     Returns:
         {"pairs": [(test, best training shape)], "iou": [...], ...}; also out/oracle.json and out/oracle.csv
@@ -430,20 +462,21 @@ def oracle_nn(
     from aonet.meshio import load_mesh
 
     out, root = Path(out_dir), Path(data_root)
+    pool_root = root if train_root is None else Path(train_root)
     tests = list_shapes(root, split, categories, limit)
-    pool = list_shapes(root, train_split, categories if train_categories is None else train_categories)
+    pool = list_shapes(pool_root, train_split, categories if train_categories is None else train_categories)
     position = {shape: j for j, shape in enumerate(pool)}
     outside = [f"{t[0]}/{t[1]} -> {r[0]}/{r[1]}" for t, r in (include or {}).items() if r not in position]
     if outside:
         raise AonetError(
             f"oracle_nn: include names training shapes outside the {train_split!r} pool ({outside[0]})"
         )
-    candidates = grid_shortlist(_grids(root, tests, grid), _grids(root, pool, grid), shortlist)
+    candidates = grid_shortlist(_grids(root, tests, grid), _grids(pool_root, pool, grid), shortlist)
 
     @functools.lru_cache(maxsize=cache)
     def mesh_of(j: int) -> trimesh.Trimesh:
         synset, model = pool[j]
-        return load_mesh(Path(f"{model}.off"), shape_mesh_bytes(root / synset / model, resolution))
+        return load_mesh(Path(f"{model}.off"), shape_mesh_bytes(pool_root / synset / model, resolution))
 
     rows, pairs, ious = [], [], []
     for t, shape in enumerate(tests):
@@ -459,11 +492,12 @@ def oracle_nn(
         ious.append(best_iou)
         rows.append((*shape, *pool[best], best_iou, listed.index(best) if best in listed else -1))
     out.mkdir(parents=True, exist_ok=True)
-    _write_predictions(out, pairs, root, resolution)
+    _write_predictions(out, pairs, pool_root, resolution)
     _write_csv(
         out / "oracle.csv", ("synset", "model", "train_synset", "train_model", "iou", "shortlist_rank"), rows
     )
-    result = {"data": str(root), "split": split, "train_split": train_split, "shortlist": shortlist, "grid": grid,
+    result = {"data": str(root), "train_data": str(pool_root), "split": split, "train_split": train_split,
+              "shortlist": shortlist, "grid": grid,
               "n_test": len(tests), "n_train_shapes": len(pool), "pairs": pairs, "iou": ious}  # fmt: skip
     atomic_write_json(out / "oracle.json", result)
     return result

@@ -127,6 +127,10 @@ E2E: dict[str, set[str] | None] = {
     "test_threads": {"test_cli_sets_the_policy_before_torch_loads"},
     "test_reconstruct": {"test_keep_freed_memory"},
     "test_mise": {"test_mise_is_model_free"},
+    "test_baselines": {  # retrieve -> eval -> compare through the CLI; the experiment grid with baselines
+        "test_retrieve_oracle_eval_compare_round_trip",
+        "test_experiment_baselines_add_labelled_rows_equal_to_standalone_retrieval",
+    },
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""
 

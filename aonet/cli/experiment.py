@@ -32,6 +32,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=positive_int, help="train.max_steps of every run")
     p.add_argument("--limit", type=positive_int, help="test shapes per category")
     p.add_argument("--router", help="trained router run to put in the ensemble manifest")
+    p.add_argument(
+        "--baselines",
+        type=name_list,
+        default=[],
+        help="also score baselines on the same test shapes, as labelled rows of Tables II-III and paired "
+        "differences in baselines.md: retrieval (nearest training image by the none model's encoder; with "
+        "--router also by the router's features), oracle (training shape of best IoU against the GT)",
+    )
+    p.add_argument(
+        "--retrieval-encoder",
+        help="variant whose trained encoder the retrieval baseline uses (default: none)",
+    )
     p.add_argument("--no-progress", action="store_true")
     add_extract(p, bf16=False)
     p.set_defaults(func=run_experiment_cmd)
@@ -56,6 +68,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_experiment_cmd(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from aonet.experiment import run_experiment
 
     result = run_experiment(
@@ -69,12 +83,16 @@ def run_experiment_cmd(args: argparse.Namespace) -> int:
         overrides=args.set,
         max_steps=args.max_steps,
         limit=args.limit,
+        baselines=args.baselines,
+        retrieval_encoder=args.retrieval_encoder,
         router=args.router,
         generate_options=extract_options(args),
         progress=not args.no_progress,
     )
     print(f"selected variants: {result['selected']}")
     print(f"tables: {', '.join(t['md'] for t in result['tables'].values())}")
+    if "baselines" in result["tables"]:
+        print(Path(result["tables"]["baselines"]["md"]).read_text(), end="")
     print(f"ensemble manifest: {result['ensemble']}")
     return 0
 
