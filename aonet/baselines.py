@@ -20,6 +20,7 @@ Per category the pool is that category's training split; for the all-class cells
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -112,7 +113,9 @@ def run_baseline_cell(
 ) -> dict[str, Any]:
     """Write one baseline's test predictions into gen/<cell>/ and score them into eval/<cell>/ (`aonet.evaluate`,
     as `aonet.experiment.run_cell` scores a model); cached in cells/<cell>.json, recomputed only when the embedder,
-    `limit` or `n_samples` differ from the cached ones. Arguments are plain values (an executor can ship them).
+    `limit`, `n_samples` or (oracle) the retrieval picks it includes differ from the cached ones (eval/<cell>/
+    rows are kept where the meshes did not change, as `aonet.evaluate` resumes). Arguments are plain values, so an
+    executor can ship them.
 
     Args:
         out_dir: the experiment folder. data_root: the dataset. category: the cell's row name ("all" for the
@@ -135,21 +138,23 @@ def run_baseline_cell(
         raise AonetError(f"unknown baseline {kind!r}; choose from {', '.join(BASELINES)}")
     name = f"{category}__{kind}"
     cell_file = out_dir / "cells" / f"{name}.json"
-    settings = {"embedder": embedder, "limit": limit, "n_samples": n_samples}
+    include = None
+    picks = out_dir / "gen" / f"{category}__retrieval" / "retrieval.json"
+    if kind == "oracle" and picks.is_file():
+        include = {tuple(t): tuple(r) for t, r in json.loads(picks.read_text())["pairs"]}
+    included = hashlib.sha1(repr(sorted(include.items())).encode()).hexdigest() if include else None
+    settings = {"embedder": embedder, "limit": limit, "n_samples": n_samples, "include": included}
+    rescore = False
     if cell_file.is_file():
         cached = json.loads(cell_file.read_text())
         if cached.get("settings") == settings:
             return cached
         log.info(f"[{name}] cached with other settings ({cached.get('settings')}): computing it again")
+        recorded = cached.get("settings") or {}
+        rescore = (recorded.get("limit"), recorded.get("n_samples")) != (limit, n_samples)
     gen, scores = out_dir / "gen" / name, out_dir / "eval" / name
     common = dict(categories=list(eval_categories), train_categories=list(train_categories), limit=limit)
     if kind == "oracle":
-        picks = out_dir / "gen" / f"{category}__retrieval" / "retrieval.json"
-        include = (
-            {tuple(t): tuple(r) for t, r in json.loads(picks.read_text())["pairs"]}
-            if picks.is_file()
-            else None
-        )
         log.info(f"[{name}] oracle nearest neighbour on the training split -> {gen}")
         picked = oracle_nn(data_root, gen, include=include, **common)
     else:
@@ -158,7 +163,7 @@ def run_baseline_cell(
         picked = retrieve(embedder_from_spec(embedder), data_root, gen, **common)
     summary = evaluate(
         gen, data_root, "test", scores, categories=list(eval_categories), n_samples=n_samples, limit=limit,
-        progress=progress,
+        overwrite=rescore, progress=progress,
     )  # fmt: skip
     result = {
         "cell": name, "category": category, "variant": kind, "baseline": True, "embedder": embedder,
@@ -219,7 +224,7 @@ def run_baselines(
                     embedder_variant=variant,
                     limit=limit,
                     progress=progress,
-                )  # fmt: skip
+                )
             )
     return done
 
@@ -284,7 +289,8 @@ def table3_rows(
         mine = {c["category"]: c for c in baseline_cells if c["variant"] == kind}
         per_category = [mine[names[s]]["test"].get(s, {}) for s in synsets if names[s] in mine]
         if per_category:
-            rows.append((f"{baseline_label(mine[names[synsets[0]]])}, per category", per_category))
+            first = next(c for category, c in mine.items() if category != "all")
+            rows.append((f"{baseline_label(first)}, per category", per_category))
         if "all" in mine:
             everywhere = [mine["all"]["test"].get(s, {}) for s in synsets]
             rows.append((f"all-class {baseline_label(mine['all'])}", everywhere))

@@ -106,6 +106,41 @@ def test_retrieve_oracle_eval_compare_round_trip(data, encoder_run, tmp_path, ca
     assert saved["iou"]["mean"] >= 0
 
 
+def test_retrieve_with_router_features_picks_the_brute_force_nearest(data, tmp_path, capsys):
+    """`--embedder router:R`: the router's pooled backbone features; the picks equal a brute-force cosine argmax
+    over the same features, computed here image by image."""
+    from aonet.data.shapenet import _load_image
+    from aonet.retrieval import _view_files, list_shapes, router_embedder
+    from aonet.router import Router, RouterConfig, save_router
+
+    torch.manual_seed(0)
+    config = RouterConfig(categories=["03001627", "03636649"], img_size=32, width=8, blocks=(1, 1, 1, 1))
+    save_router(Router(config), tmp_path / "router")
+    out = tmp_path / "out"
+    result = run_cli(["retrieve", "--embedder", f"router:{tmp_path / 'router'}", "--data", data, "--out", out,
+                      "--views", "0", "--no-progress"], capsys)  # fmt: skip
+    assert result.code == 0, result.stderr
+    assert "router features" in result.stdout
+    embed = router_embedder(tmp_path / "router").embed
+
+    def feature(shape: tuple[str, str]) -> np.ndarray:
+        with torch.no_grad():
+            v = embed(_load_image(_view_files(data / shape[0] / shape[1])[0], 32)[None])[0].numpy()
+        return v / np.linalg.norm(v)
+
+    pool = list_shapes(data, "train")
+    keys = np.stack([feature(shape) for shape in pool])
+    for pick in read_csv(out / "retrieval.csv"):
+        similarity = keys @ feature((pick["synset"], pick["model"]))
+        own = [i for i, shape in enumerate(pool) if shape[0] == pick["synset"]]  # the pool: its category
+        best = pool[max(own, key=lambda i: similarity[i])]
+        assert (pick["train_synset"], pick["train_model"]) == best
+        assert float(pick["cosine"]) == pytest.approx(similarity[pool.index(best)], abs=1e-5)
+        assert (out / "meshes" / pick["synset"] / f"{pick['model']}.off").read_bytes() == (
+            data / best[0] / best[1] / "model.off"
+        ).read_bytes()
+
+
 # ------------------------------------------------------------------------------------------------ bad input
 
 
