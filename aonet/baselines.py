@@ -151,7 +151,7 @@ def run_baseline_cell(
             return cached
         log.info(f"[{name}] cached with other settings ({cached.get('settings')}): computing it again")
         recorded = cached.get("settings") or {}
-        rescore = (recorded.get("limit"), recorded.get("n_samples")) != (limit, n_samples)
+        rescore = bool(recorded) and (recorded.get("limit"), recorded.get("n_samples")) != (limit, n_samples)
     gen, scores = out_dir / "gen" / name, out_dir / "eval" / name
     common = dict(categories=list(eval_categories), train_categories=list(train_categories), limit=limit)
     if kind == "oracle":

@@ -112,30 +112,16 @@ def check_variants(args: argparse.Namespace) -> list[str]:
 def baseline_cell(
     kind: str, out: Path, data: Path, synsets: list[str], args: argparse.Namespace
 ) -> dict[str, Any]:
-    """Write the retrieval or oracle meshes for the test split and score them; cached in cells/all__<kind>.json."""
-    from aonet.evaluate import evaluate
-    from aonet.fileio import atomic_write_json
-    from aonet.retrieval import model_embedder, oracle_nn, retrieve
+    """Write the retrieval or oracle meshes for the test split and score them (`aonet.baselines.run_baseline_cell`:
+    the oracle includes the retrieval's picks); cached in cells/all__<kind>.json."""
+    from aonet.baselines import run_baseline_cell
 
-    cell_file = out / "cells" / f"all__{kind}.json"
-    if cell_file.is_file():
-        return json.loads(cell_file.read_text())
-    gen_dir = out / "gen" / f"all__{kind}"
-    if kind == "retrieval":
-        run = out / "runs" / "all" / args.retrieval_encoder
-        picked = retrieve(model_embedder(run, device="cpu"), data, gen_dir, categories=synsets)
-    else:
-        retrieval = out / "gen" / "all__retrieval" / "retrieval.json"
-        include = ({tuple(t): tuple(r) for t, r in json.loads(retrieval.read_text())["pairs"]}
-                   if retrieval.is_file() else None)  # fmt: skip
-        picked = oracle_nn(data, gen_dir, categories=synsets, include=include)
-    summary = evaluate(
-        gen_dir, data, "test", out / "eval" / f"all__{kind}", categories=synsets, progress=True
-    )
-    result = {"cell": f"all__{kind}", "variant": kind, "test": summary["categories"], "test_mean": summary["mean"],
-              "val_iou": float("nan"), "n_train_shapes": picked["n_train_shapes"]}  # fmt: skip
-    atomic_write_json(cell_file, result)
-    return result
+    run = out / "runs" / "all" / args.retrieval_encoder
+    return run_baseline_cell(
+        out_dir=out, data_root=str(data), category="all", kind=kind, train_categories=synsets,
+        eval_categories=synsets, embedder=f"model:{run}" if kind == "retrieval" else None,
+        embedder_variant=args.retrieval_encoder if kind == "retrieval" else None, limit=None, progress=True,
+    )  # fmt: skip
 
 
 def paired_table(out: Path, cells: dict[str, Any], bootstrap: int) -> tuple[list[str], dict[str, Any]]:
