@@ -28,7 +28,8 @@ class ModelConfig:
     """Size of the image code c produced by the encoder."""
     decoder: str = "onet"
     """Name of the decoder builder in `aonet.models.DECODERS`; "onet" = ONet's conditional ResNet decoder
-    (`DecoderCBatchNorm`), configured by hidden_size, n_blocks and decoder_norm."""
+    (`DecoderCBatchNorm`), configured by hidden_size, n_blocks and decoder_norm; "xattn" = the same with
+    cross-attention from the points to image tokens (`aonet.models.xattn`, the xattn_* fields)."""
     hidden_size: int = 256
     """Width of the decoder's ResNet blocks."""
     n_blocks: int = 5
@@ -45,6 +46,12 @@ class ModelConfig:
     """Channels of ResNet stem/layer1 (64 = torchvision ResNet-18); layers 2-4 double it."""
     encoder_blocks: tuple[int, int, int, int] = (2, 2, 2, 2)
     """BasicBlocks per ResNet layer ((2,2,2,2) = ResNet-18)."""
+    xattn_layers: tuple[int, ...] = (3, 4)
+    """`xattn` decoder: ResNet layers (subset of 1..4) whose feature maps are its image tokens."""
+    xattn_dim: int = 128
+    """`xattn` decoder: width of the image tokens and of the attended feature."""
+    xattn_heads: int = 4
+    """`xattn` decoder: attention heads (must divide xattn_dim)."""
     pretrained: str | None = None
     """Encoder initialisation: None (random), a local torchvision ResNet-18 state-dict file, or
     "imagenet" (torchvision's weights; downloads once if not cached — never used by tests)."""
@@ -194,6 +201,9 @@ RANGES: dict[str, Range] = {
     "model.attention_reduction": Range(1, _query_channels, why="query/key channels C/k must be at least 1"),
     "model.encoder_width": Range(1, why="ResNet stem channels"),
     "model.encoder_blocks": Range(1, why="BasicBlocks per ResNet layer"),
+    "model.xattn_layers": Range(1, 4, why="ResNet layers: a subset of 1..4"),
+    "model.xattn_dim": Range(1, why="token width"),
+    "model.xattn_heads": Range(1, lambda model: model.xattn_dim, why="attention heads, dividing xattn_dim"),
     "data.img_size": Range(1, why="pixels"),
     "data.n_points": Range(1, why="points per shape per step"),
     "data.workers": Range(0, why="0 = load in the main process"),
@@ -304,6 +314,11 @@ def _adain(cfg: Config) -> None:
     cfg.model.decoder_norm = "adain"
 
 
+def _xattn(cfg: Config) -> None:
+    """Cross-attention from the decoder's points to the encoder's layer-3/4 tokens (`aonet.models.xattn`)."""
+    cfg.model.decoder = "xattn"
+
+
 def _tiny(cfg: Config) -> None:
     """Small images and widths so tests and smoke runs take seconds on a CPU."""
     cfg.model.c_dim, cfg.model.hidden_size, cfg.model.n_blocks = 32, 32, 2
@@ -322,11 +337,13 @@ PRESETS: dict[str, Callable[[Config], None]] = {
     "attn34": _attention(3, 4),
     "attn1234": _attention(1, 2, 3, 4),
     "adain": _adain,
+    "xattn": _xattn,
     "tiny": _tiny,
 }
-"""Named presets. Training presets: onet, paper, tiny. Model variants: none, attn12, attn34, attn1234, adain."""
+"""Named presets. Training presets: onet, paper, tiny. Model variants: none, attn12, attn34, attn1234, adain,
+xattn (composes with the encoder variants: "paper+attn34+xattn")."""
 
-VARIANTS = ("none", "attn12", "attn34", "attn1234", "adain")
+VARIANTS = ("none", "attn12", "attn34", "attn1234", "adain", "xattn")
 
 
 def get_config(name: str = "onet") -> Config:

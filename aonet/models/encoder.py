@@ -177,6 +177,12 @@ class ResNetEncoder(nn.Module):
             maps[i] = x
         return maps
 
+    def code_and_maps(self, images: torch.Tensor) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
+        """images (B, 3, H, W) in [0, 1] -> (code (B, c_dim), `feature_maps(images)`) from one pass (for a
+        decoder that attends over the maps; the code is `forward`'s)."""
+        maps = self.feature_maps(images)
+        return self.fc(torch.flatten(self.features.avgpool(maps[4]), 1)), maps
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """images (B, 3, H, W) float in [0, 1] -> code (B, c_dim)."""
         x = self.feature_maps(images)[4]

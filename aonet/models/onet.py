@@ -52,9 +52,15 @@ class OccupancyNetwork(nn.Module):
         self.config = config
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """images (B, 3, H, W) float in [0, 1] -> code c (B, c_dim)."""
+        """images (B, 3, H, W) float in [0, 1] -> code c (B, c_dim); for a decoder that attends over the
+        encoder's feature maps (one with `code_from_features`, e.g. xattn), its code built from c and those maps
+        (B, c_dim + ...)."""
         _check_images(images)
-        return self.encoder(images)
+        pack = getattr(self.decoder, "code_from_features", None)
+        if pack is None:
+            return self.encoder(images)
+        c, maps = self.encoder.code_and_maps(images)
+        return pack(c, maps)
 
     def decode(self, points: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         """points (B, T, 3) in the object frame, code c (B, c_dim) -> occupancy logits (B, T)."""
@@ -100,7 +106,27 @@ def _onet_decoder(cfg: ModelConfig) -> OccupancyDecoder:
     )
 
 
-DECODERS: dict[str, DecoderBuilder] = {"onet": _onet_decoder}
+def _xattn_decoder(cfg: ModelConfig) -> nn.Module:
+    """ONet's decoder with cross-attention to the encoder's `xattn_layers` maps (`aonet.models.xattn`)."""
+    from aonet.models.xattn import build_xattn_decoder
+
+    if cfg.xattn_dim % cfg.xattn_heads:
+        raise AonetError(
+            f"model.xattn_heads = {cfg.xattn_heads}: must divide model.xattn_dim = {cfg.xattn_dim}"
+        )
+    return build_xattn_decoder(
+        c_dim=cfg.c_dim,
+        hidden_size=cfg.hidden_size,
+        n_blocks=cfg.n_blocks,
+        norm=cfg.decoder_norm,
+        encoder_width=cfg.encoder_width,
+        layers=cfg.xattn_layers,
+        token_dim=cfg.xattn_dim,
+        heads=cfg.xattn_heads,
+    )
+
+
+DECODERS: dict[str, DecoderBuilder] = {"onet": _onet_decoder, "xattn": _xattn_decoder}
 """Decoder builders by name (`ModelConfig.decoder`). A new decoder is one entry: `DECODERS["mine"] = build_mine`
 (registered before the config is built or a run using it is loaded)."""
 
