@@ -13,7 +13,7 @@ import trimesh
 
 from aonet.device import fast_bf16
 from aonet.mise import extract_mesh
-from aonet.models.folded import FoldedDecoder, can_fold
+from aonet.models.folded import FoldedDecoder, FoldedXAttnDecoder, can_fold, can_fold_xattn
 
 ROW_MULTIPLE = 512
 """ModelField pads each decoder call to a multiple of this many points, so that the few distinct shapes keep
@@ -76,10 +76,13 @@ class ModelField:
         # fewer passes. Other models go through model.decode (under autocast for bf16).
         self._folded: dict[bool, Any] = {}
         decoder = getattr(model, "decoder", None)
-        if can_fold(decoder):
-            self._folded[False] = FoldedDecoder(decoder, self.code, compile=compile and not bf16)
+        folded = (
+            FoldedDecoder if can_fold(decoder) else FoldedXAttnDecoder if can_fold_xattn(decoder) else None
+        )
+        if folded is not None:  # the xattn one folds its CBN blocks; its attention stays per point
+            self._folded[False] = folded(decoder, self.code, compile=compile and not bf16)
             if bf16:
-                self._folded[True] = FoldedDecoder(decoder, self.code, dtype=torch.bfloat16, compile=compile)
+                self._folded[True] = folded(decoder, self.code, dtype=torch.bfloat16, compile=compile)
 
     def _decode(self, points: torch.Tensor, bf16: bool) -> torch.Tensor:
         n = len(points)

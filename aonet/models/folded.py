@@ -154,15 +154,85 @@ class FoldedDecoder:
             if logits is not None:
                 return logits
         net = points.float() @ self.w_p  # (N, hidden) float32 residual stream, without its biases
+        return self.head(self.run_blocks(net, self.blocks))
+
+    def run_blocks(self, net: torch.Tensor, blocks: tuple) -> torch.Tensor:
+        """The folded `blocks` (a slice of `self.blocks`) on the bias-free residual stream net (N, hidden)."""
         if self.dtype == torch.float32:
-            for s0, t0, w0, b0, w1 in self.blocks:
+            for s0, t0, w0, b0, w1 in blocks:
                 h = torch.addcmul(t0, net, s0).relu_()
                 h = torch.addmm(b0, h, w0).relu_()
                 net = torch.addmm(net, h, w1)  # residual add fused into the matmul
         else:
-            for s0, t0, w0, b0, w1 in self.blocks:
+            for s0, t0, w0, b0, w1 in blocks:
                 h = _relu_bits_(torch.addcmul(t0, net, s0).to(self.dtype))
                 h = _relu_bits_(torch.addmm(b0, h, w0))
                 net += h @ w1
+        return net
+
+    def head(self, net: torch.Tensor) -> torch.Tensor:
+        """The folded output norm + ReLU + fc_out: bias-free stream (N, hidden) -> logits (N,) float32."""
         h = torch.addcmul(self.t, net, self.s).relu_()
         return torch.addmm(self.b_out, h, self.w_out).squeeze(-1)
+
+
+def can_fold_xattn(decoder: object) -> bool:
+    """Whether `decoder` is an eval-mode batch-norm `XAttnDecoder` (what `FoldedXAttnDecoder` accepts)."""
+    from aonet.models.xattn import XAttnDecoder
+
+    return isinstance(decoder, XAttnDecoder) and not decoder.training and decoder.norm.bn is not None
+
+
+class FoldedXAttnDecoder:
+    """The eval-mode xattn decoder (`aonet.models.xattn`) specialised to one code: inference only.
+
+    What depends on the image only is computed once: the CBN blocks are folded as in `FoldedDecoder` (per-image
+    scale/shift from c), the keys and values of the image tokens, and the gated injection weights
+    gate_i * W_i. What depends on the point stays per point: the query (LayerNorm of the stream after block 0),
+    the attention (fused `scaled_dot_product_attention`, float32) and the injections. With bf16, the block
+    matmuls and the injection matmuls run in bf16 (the stream stays float32, as `FoldedDecoder`). `compile` is
+    not applied (the attention runs eagerly; one info line).
+
+    Args:
+        decoder: an eval-mode batch-norm `XAttnDecoder` (`can_fold_xattn`).
+        code: one code (c_dim + N * token_dim,) or (1, ...) from `OccupancyNetwork.encode`.
+        dtype: float32, or bfloat16 for the matmuls of the blocks and injections.
+        compile: ignored (logged).
+
+    Call it with points (N, 3) in the object frame -> logits (N,) float32.
+    """
+
+    @torch.no_grad()
+    def __init__(
+        self, decoder: Any, code: torch.Tensor, dtype: torch.dtype = torch.float32, compile: bool = False
+    ):
+        if compile:
+            log.info("torch.compile is not applied to the xattn decoder (its attention runs eagerly)")
+        c, tokens = decoder.split_code(code.reshape(1, -1).float())
+        self.plain = FoldedDecoder(decoder, c, dtype=dtype)
+        self.cross = decoder.cross
+        self.keys, self.values = (
+            t.contiguous() for t in decoder.cross.keys_values(tokens)
+        )  # (1, heads, N, d)
+        # the true stream after block 0 is the folded (bias-free) one plus the biases added to it so far
+        self.query_offset = (decoder.fc_p.bias + decoder.blocks[0].fc_1.bias).detach().float()
+        self.dtype = dtype
+        self.inject = tuple(
+            (
+                (gate * layer.weight).t().detach().to(dtype).contiguous(),  # (token_dim, hidden)
+                (gate * layer.bias).detach().float(),
+            )
+            for layer, gate in zip(decoder.inject, decoder.gate, strict=True)
+        )
+
+    @torch.no_grad()
+    def __call__(self, points: torch.Tensor) -> torch.Tensor:
+        """points (N, 3) -> logits (N,) float32."""
+        f = self.plain
+        net = f.run_blocks(points.float() @ f.w_p, f.blocks[:1])  # (N, hidden), bias-free stream
+        a = self.cross.attend((net + self.query_offset)[None], self.keys, self.values)[0].to(self.dtype)
+        for i, (w, b) in enumerate(self.inject):
+            net += a @ w
+            net += b
+            net = f.run_blocks(net, f.blocks[i + 1 : i + 2])  # the last injection is before the output norm
+        return f.head(net)
