@@ -127,6 +127,10 @@ E2E: dict[str, set[str] | None] = {
     "test_threads": {"test_cli_sets_the_policy_before_torch_loads"},
     "test_reconstruct": {"test_keep_freed_memory"},
     "test_mise": {"test_mise_is_model_free"},
+    "test_xattn": {  # a fresh process measuring peak memory; a training run
+        "test_peak_memory_of_forward_backward_stays_far_below_the_matrix",
+        "test_trainer_trains_saves_and_reloads_an_xattn_run",
+    },
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""
 

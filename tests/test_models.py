@@ -506,5 +506,7 @@ def test_decoder_registry_builds_saves_and_loads_a_new_decoder(monkeypatch, tmp_
     del old["decoder"]
     assert config_from_dict(old).model.decoder == "onet"
     assert isinstance(build_model(config_from_dict(old)).decoder, OccupancyDecoder)
-    with pytest.raises(ValueError, match=r"model.decoder = 'nope': no such decoder; registered: onet, toy"):
+    with pytest.raises(
+        ValueError, match=r"model.decoder = 'nope': no such decoder; registered: onet, xattn, toy"
+    ):
         build_model(ModelConfig(decoder="nope"))
