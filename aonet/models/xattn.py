@@ -5,7 +5,7 @@ N image tokens instead of the other T points, through `scaled_dot_product_attent
 kernels keep only (B, heads, T) softmax statistics for backward, never the (B, heads, T, N) weights. Choices:
 
 - **Tokens**: the encoder's layer-3 and layer-4 maps by default (14x14 + 7x7 = 245 tokens at 224 px: mid-level
-  parts and the semantic layer; layers 1-2 would add 3,920 low-level tokens for 16x the attention cost). Each map
+  parts and the semantic layer; layers 1-2 would add 3,920 low-level tokens for 17x the attention cost). Each map
   is projected to `token_dim`, given a fixed 2-D sinusoidal encoding of its pixel-centre position in [-1, 1]^2
   (resolution-free, so it works at 64 px as at 224 px, and no learnt table tied to one image size) plus a learnt
   per-layer embedding (which scale a token comes from), then layer-normalised. No camera is used: where a point
