@@ -131,6 +131,10 @@ E2E: dict[str, set[str] | None] = {
         "test_retrieve_oracle_eval_compare_round_trip",
         "test_experiment_baselines_add_labelled_rows_equal_to_standalone_retrieval",
     },
+    "test_xattn": {  # a fresh process measuring peak memory; a training run
+        "test_peak_memory_of_forward_backward_stays_far_below_the_matrix",
+        "test_trainer_trains_saves_and_reloads_an_xattn_run",
+    },
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""
 
