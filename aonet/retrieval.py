@@ -70,20 +70,22 @@ class ImageEmbedder:
 
 
 def model_embedder(run_dir: str | os.PathLike, device: str | torch.device | None = None) -> ImageEmbedder:
-    """The encoder of a trained reconstruction run: the code c = `model.encode(images)` (B, c_dim).
+    """The encoder of a trained reconstruction run: the global code c of `model.encode(images)` (B, c_dim).
 
     c is what conditions the decoder, so images whose codes are close give similar occupancy fields: the
     embedding the network itself uses for shape (Tatarchenko et al. retrieve with a network's own features too).
+    An `xattn` network's code also carries its image tokens after c (`XAttnDecoder.split_code`); only c is used.
     """
     from aonet.checkpoint import load_model, read_config
     from aonet.device import select_device
 
     dev = select_device(device)
     model = load_model(run_dir, device=dev)
-    size = read_config(run_dir).data.img_size
+    cfg = read_config(run_dir)
+    size, c_dim = cfg.data.img_size, cfg.model.c_dim
 
     def embed(images: torch.Tensor) -> torch.Tensor:
-        return model.encode(images.to(dev)).float().cpu()
+        return model.encode(images.to(dev))[:, :c_dim].float().cpu()
 
     return ImageEmbedder(embed, size, f"encoder of {run_dir}")
 

@@ -175,3 +175,22 @@ def test_occupancy_mesh_recovers_the_shape():
     probes = np.array([[0.0, 0.0, 0.0], [0.35, 0.0, 0.0]])  # the hole, the wall
     assert inside(np.asarray(mesh.vertices), np.asarray(mesh.faces), probes).tolist() == [False, True]
     assert len(occupancy_mesh(points, np.zeros(len(points), dtype=bool)).faces) == 0
+
+
+def test_model_embedder_of_an_xattn_run_is_the_global_code_only(tmp_path):
+    """An xattn network's code is c followed by its image tokens; retrieval embeds with c alone (B, c_dim)."""
+    from aonet.checkpoint import save_model
+    from aonet.config import get_config
+    from aonet.models import build_model
+
+    torch.manual_seed(0)
+    cfg = get_config("tiny+xattn")
+    model = build_model(cfg.model).eval()
+    save_model(model, tmp_path, config=cfg)
+    images = torch.rand(2, 3, cfg.data.img_size, cfg.data.img_size)
+    embedded = model_embedder(tmp_path, device="cpu").embed(images)
+    with torch.no_grad():
+        code = model.encode(images)
+    assert code.shape[1] > cfg.model.c_dim  # the tokens follow c
+    assert embedded.shape == (2, cfg.model.c_dim)
+    torch.testing.assert_close(embedded, code[:, : cfg.model.c_dim])
