@@ -127,6 +127,14 @@ E2E: dict[str, set[str] | None] = {
     "test_threads": {"test_cli_sets_the_policy_before_torch_loads"},
     "test_reconstruct": {"test_keep_freed_memory"},
     "test_mise": {"test_mise_is_model_free"},
+    "test_cluster_scripts": {  # the sbatch example run as SLURM would; gpu_check.sh in a fresh shell
+        "test_slurm_train_example_requeues_on_the_time_limit_warning_and_the_requeued_job_continues",
+        "test_gpu_check_without_cuda_says_not_run_and_exits_0",
+    },
+    "test_cuda": {  # training runs on the GPU, 2-process NCCL DDP
+        "test_fp16_training_runs_the_grad_scaler_and_resume_restores_it",
+        "test_syncbn_two_nccl_processes_follow_the_single_gpu_curve",
+    },
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""
 
