@@ -12,7 +12,7 @@
 #   c) extraction seconds per mesh (MISE 32 -> 128 + marching cubes, full-size model): goal <= 0.1 s
 #   d) evaluation per mesh: CPU only (aonet.geometry.nearest_neighbours is pykdtree; there is no CUDA path)
 #
-# Data: `aonet build-data --synthetic` (4 categories x 16 shapes at ONet's sizes) into a temporary folder.
+# Data: `aonet build-data --synthetic` (4 categories x 24 shapes at ONet's sizes) into a temporary folder.
 # Writes DIR/gpu_check_results.md (the tables), DIR/<step>.log and DIR/rows_*.json; DIR defaults to $OUT when set
 # (the device tool's output folder), else ${TMPDIR:-/tmp}/aonet-gpu-check. Exit code: 0 when every step passed
 # (or when there is no CUDA: then it says "not run"), 1 when a step failed or timed out.
@@ -36,7 +36,7 @@ while (($#)); do
     case $1 in
         --cpu-dry-run) DRY=1 ;;
         --out) OUTDIR=${2:?--out needs a folder}; shift ;;
-        -h | --help) sed -n '2,24p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
+        -h | --help) sed -n '2,22p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'; exit 0 ;;
         *) echo "gpu_check.sh: unknown option $1 (see --help)" >&2; exit 2 ;;
     esac
     shift
@@ -90,7 +90,7 @@ if [[ $DRY == 1 ]]; then
 else
     MODE="CUDA"
     DEV=cuda
-    DATA_ARGS=(--categories chair,table,car,airplane --shapes-per-category 16 --workers "$CPUS")
+    DATA_ARGS=(--categories chair,table,car,airplane --shapes-per-category 24 --workers "$CPUS")
     PRESETS=(onet paper+attn12)
     WORKERS=$((CPUS > 4 ? (CPUS - 2 > 12 ? 12 : CPUS - 2) : 2))
     TRAIN_ARGS=(--batch 64 --steps 60 --warmup 10 --workers "$WORKERS")

@@ -78,9 +78,14 @@ def test_fp16_training_runs_the_grad_scaler_and_resume_restores_it(tiny_data, tm
     batch = torch.utils.data.default_collate([ds[i] for i in range(len(ds))])
     on_cpu, on_gpu = load_model(straight / LATEST, device="cpu"), load_model(straight / LATEST, device="cuda")
     assert next(on_cpu.parameters()).device.type == "cpu"
-    with torch.no_grad():
-        cpu_logits = on_cpu(batch["points"], batch["image"])
-        gpu_logits = on_gpu(batch["points"].cuda(), batch["image"].cuda()).cpu()
+    tf32 = torch.backends.cudnn.allow_tf32
+    torch.backends.cudnn.allow_tf32 = False  # fp32 convolutions, so that only summation order differs
+    try:
+        with torch.no_grad():
+            cpu_logits = on_cpu(batch["points"], batch["image"])
+            gpu_logits = on_gpu(batch["points"].cuda(), batch["image"].cuda()).cpu()
+    finally:
+        torch.backends.cudnn.allow_tf32 = tf32
     assert (cpu_logits - gpu_logits).abs().max() < 1e-2 * max(1.0, float(cpu_logits.abs().max()))
 
 
@@ -138,7 +143,9 @@ def check_bf16_extraction(device: str) -> None:
 def test_checked_bf16_extraction_on_cuda_keeps_the_fp32_mesh():
     from aonet.device import fast_bf16
 
-    assert fast_bf16("cuda") == torch.cuda.is_bf16_supported()  # the default (bf16=None) path picks bf16 here
+    if not torch.cuda.is_bf16_supported():
+        pytest.skip(f"{torch.cuda.get_device_name()} has no bf16")
+    assert fast_bf16("cuda")  # so ExtractOptions' default (bf16=None) takes the checked-bf16 path on this GPU
     check_bf16_extraction("cuda")
 
 
