@@ -82,7 +82,7 @@ def test_slurm_train_example_requeues_on_the_time_limit_warning_and_the_requeued
     the step reached; the same script again (the requeued job) resumes there, finishes and does not requeue."""
     run = tmp_path / "run"
     env = _slurm_env(tmp_path, run, tiny_data)
-    args = ["--max-steps", "40", "--threads", "1"]
+    args = ["--max-steps", "60", "--threads", "1"]
     job = subprocess.Popen(["bash", str(SBATCH), *args], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
                            stderr=subprocess.STDOUT, text=True, start_new_session=True)  # fmt: skip
     try:
@@ -100,7 +100,7 @@ def test_slurm_train_example_requeues_on_the_time_limit_warning_and_the_requeued
         job.wait()
     assert job.returncode == EXIT_REQUEUE, out[-3000:]
     saved = load_checkpoint(run / LATEST).train_state["step"]
-    assert 10 <= saved < 40
+    assert 10 <= saved < 60
     assert f"stopped by SIGUSR1 at step {saved}" in out and "requeueing" in out
     assert (tmp_path / "scontrol.log").read_text().split("\n")[:-1] == ["requeue 4242"]
 
@@ -109,7 +109,7 @@ def test_slurm_train_example_requeues_on_the_time_limit_warning_and_the_requeued
                            timeout=180)  # fmt: skip
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
     assert f"resuming at step {saved}" in again.stderr
-    assert load_checkpoint(run / LATEST).train_state["step"] == 40
+    assert load_checkpoint(run / LATEST).train_state["step"] == 60
     assert (tmp_path / "scontrol.log").read_text().split("\n")[:-1] == ["requeue 4242"]  # not requeued again
 
 
