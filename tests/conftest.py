@@ -135,6 +135,14 @@ E2E: dict[str, set[str] | None] = {
         "test_peak_memory_of_forward_backward_stays_far_below_the_matrix",
         "test_trainer_trains_saves_and_reloads_an_xattn_run",
     },
+    "test_cluster_scripts": {  # the sbatch example run as SLURM would; gpu_check.sh in a fresh shell
+        "test_slurm_train_example_requeues_on_the_time_limit_warning_and_the_requeued_job_continues",
+        "test_gpu_check_without_cuda_says_not_run_and_exits_0",
+    },
+    "test_cuda": {  # training runs on the GPU, 2-process NCCL DDP
+        "test_fp16_training_runs_the_grad_scaler_and_resume_restores_it",
+        "test_syncbn_two_nccl_processes_follow_the_single_gpu_curve",
+    },
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""
 
