@@ -15,7 +15,9 @@ import hashlib
 import logging
 import math
 import os
+import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,9 +28,12 @@ from aonet.evalrows import ROW_FIELDS, RowLog, read_rows, write_rows
 from aonet.fileio import atomic_write_json, atomic_write_text
 from aonet.meshio import MESH_EXTENSIONS
 from aonet.metrics import FSCORE_THRESHOLD, MAX_ABS_COORDINATE, coordinate_problem
+from aonet.shards import batch_label, batches, part_dir, task_progress
 
 if TYPE_CHECKING:
     import trimesh
+
+    from aonet.executors import Executor
 
 log = logging.getLogger(__name__)
 
@@ -329,6 +334,214 @@ def evaluation_settings(
     }
 
 
+@dataclass(frozen=True)
+class _ScoreJob:
+    """What scoring one shape needs besides the shape (picklable: sent to executor tasks)."""
+
+    meshes_dir: str
+    data_root: str
+    out: str
+    settings: dict[str, Any]  # `evaluation_settings`
+    n_samples: int
+    seed: int
+    fscore_threshold: float
+    skip_bad_gt: bool
+
+
+def _score_shape(
+    job: _ScoreJob,
+    synset: str,
+    category: str,
+    model: str,
+    path: Path | None,
+    data: bytes | None,
+    digest: str,
+    problem: str,
+    t0: float,
+) -> tuple[dict[str, Any] | None, str]:
+    """(row, "") of one shape whose prediction was read (`_read_prediction`) at time t0, or (None, reason) when
+    its ground truth is bad and `job.skip_bad_gt`.
+
+    Raises:
+        AonetError: bad ground truth, without `job.skip_bad_gt`.
+    """
+    from aonet.data import load_sample_dir
+    from aonet.metrics import eval_mesh
+
+    model_dir = Path(job.data_root) / synset / model
+    try:
+        gt = load_sample_dir(model_dir)
+        _check_ground_truth(gt, model_dir)
+    except (AonetError, FileNotFoundError) as exc:
+        if not job.skip_bad_gt:
+            raise AonetError(f"bad ground truth: {exc} (--skip-bad-gt skips and lists such shapes)") from exc
+        return None, str(exc)
+    mesh = None
+    if data is not None:
+        mesh, problem = _load_prediction(path, data)
+    scores = eval_mesh(
+        mesh,
+        gt["pointcloud"],
+        gt["normals"],
+        gt["points"],
+        gt["occupancies"],
+        n_samples=job.n_samples,
+        seed=job.seed,
+        fscore_threshold=job.fscore_threshold,
+        check_inputs=False,
+    )  # fmt: skip  (checked above: _check_ground_truth, _load_prediction)
+    return {
+        "synset": synset, "category": category, "model": model,
+        "missing": path is None, "unreadable": bool(problem), "problem": " ".join(problem.split())[:300],
+        **scores, "vertices": 0 if mesh is None else len(mesh.vertices),
+        "faces": 0 if mesh is None else len(mesh.faces), "seconds": time.perf_counter() - t0,
+        "mesh_sha1": digest,
+    }, ""  # fmt: skip
+
+
+def _score_here(
+    job: _ScoreJob,
+    shapes: list[tuple[str, str]],
+    category_names: dict[str, str],
+    row_log: RowLog,
+    rows: dict[tuple[str, str], dict[str, Any]],
+    skipped: dict[str, str],
+    progress: bool,
+) -> int:
+    """Score `shapes` one by one in this process, each row appended to `row_log` at once and put in `rows`
+    (shapes with bad ground truth in `skipped`); a shape whose row is in `row_log` for the same mesh file is
+    taken as it is. Returns how many were taken so (resumed)."""
+    from tqdm import tqdm
+
+    resumed, iou_sum = 0, 0.0
+    bar = tqdm(shapes, desc="eval", unit="shape", disable=not progress, dynamic_ncols=True)
+    for synset, model in bar:
+        t0 = time.perf_counter()
+        path = find_mesh(job.meshes_dir, synset, model)
+        data, digest, problem = _read_prediction(path)
+        previous = row_log.rows.get((synset, model))
+        if previous is not None and previous.get("mesh_sha1") == digest:
+            rows[(synset, model)] = previous  # scored before, the same mesh
+            resumed += 1
+            iou_sum += previous["iou"]
+            continue
+        category = category_names.get(synset, synset)
+        row, reason = _score_shape(job, synset, category, model, path, data, digest, problem, t0)
+        if row is None:
+            skipped[f"{synset}/{model}"] = reason
+            continue
+        rows[(synset, model)] = row_log.append(row)
+        iou_sum += rows[(synset, model)]["iou"]
+        bar.set_postfix(iou=f"{iou_sum / len(rows):.3f}")
+    return resumed
+
+
+def _score_batch(task: tuple[_ScoreJob, int, list[tuple[str, str, str]]]) -> dict[str, Any]:
+    """Executor task: score a batch of (synset, category, model), each row appended to the task's own
+    OUT/.parts/<index>/per_shape.csv at once (a retried task resumes it).
+
+    Returns:
+        {"skipped": {"synset/model": reason}, "error": None or the bad-ground-truth message that stopped it}.
+    """
+    job, index, shapes = task
+    skipped: dict[str, str] = {}
+    with RowLog(part_dir(job.out, index), job.settings) as part:
+        for synset, category, model in shapes:
+            t0 = time.perf_counter()
+            path = find_mesh(job.meshes_dir, synset, model)
+            data, digest, problem = _read_prediction(path)
+            previous = part.rows.get((synset, model))
+            if previous is not None and previous.get("mesh_sha1") == digest:
+                continue  # scored by an earlier attempt of this task
+            try:
+                row, reason = _score_shape(job, synset, category, model, path, data, digest, problem, t0)
+            except AonetError as exc:  # returned, so that the driver raises it as a local run does
+                return {"skipped": skipped, "error": str(exc)}
+            if row is None:
+                skipped[f"{synset}/{model}"] = reason
+            else:
+                part.append(row)
+    return {"skipped": skipped, "error": None}
+
+
+def _absorb_parts(
+    out: Path,
+    row_log: RowLog,
+    settings: dict[str, Any],
+    keep: set[tuple[str, str]],
+    *,
+    discard: bool = False,
+) -> dict[tuple[str, str], dict[str, Any]]:
+    """Move the rows that executor tasks left in OUT/.parts into `row_log` (appended, and in `row_log.rows`),
+    those of shapes in `keep` only, then delete the parts. `discard`: delete them unread (an overwrite).
+
+    Returns:
+        the rows moved, by (synset, model).
+    """
+    root = part_dir(out)
+    moved: dict[tuple[str, str], dict[str, Any]] = {}
+    if not root.is_dir():
+        return moved
+    for folder in sorted(p for p in root.iterdir() if p.is_dir()) if not discard else ():
+        try:
+            with RowLog(folder, settings) as part:
+                found = part.rows
+        except AonetError as exc:  # other settings (an overwrite since), or corrupt: scored again
+            log.warning(f"{folder}: discarded ({exc})")
+            found = {}
+        for key, row in found.items():
+            if key in keep:
+                moved[key] = row_log.rows[key] = row_log.append(row)
+        shutil.rmtree(folder, ignore_errors=True)
+    shutil.rmtree(root, ignore_errors=True)
+    return moved
+
+
+def _score_sharded(
+    executor: Executor,
+    job: _ScoreJob,
+    shapes: list[tuple[str, str]],
+    category_names: dict[str, str],
+    row_log: RowLog,
+    rows: dict[tuple[str, str], dict[str, Any]],
+    skipped: dict[str, str],
+    progress: bool,
+) -> int:
+    """`_score_here` with the executor's tasks (`_score_batch`) scoring batches of the shapes not resumed: their
+    rows are moved into `row_log` and `rows` at the end (also when a task failed), bad ground truth into `skipped`
+    (or raised, the first one in the order of a local run). Returns how many shapes were resumed."""
+    from tqdm import tqdm
+
+    from aonet.executors import Resources
+
+    todo = []
+    for synset, model in shapes:
+        previous = row_log.rows.get((synset, model))
+        if previous is not None:  # only these meshes are read here: the tasks read the others
+            digest = _read_prediction(find_mesh(job.meshes_dir, synset, model))[1]
+            if previous.get("mesh_sha1") == digest:
+                rows[(synset, model)] = previous
+                continue
+        todo.append((synset, model))
+    groups = batches([(synset, category_names.get(synset, synset), model) for synset, model in todo])
+    labels = [batch_label(group, lambda shape: f"{shape[0]}/{shape[2]}") for group in groups]
+    bar = tqdm(total=len(groups), desc=f"eval ({executor.name})", unit="task", disable=not progress,
+               dynamic_ncols=True)  # fmt: skip
+    try:
+        results = executor.map(_score_batch, [(job, i, group) for i, group in enumerate(groups)],
+                               resources=Resources(cpus=1), labels=labels,
+                               on_progress=task_progress(bar)) if groups else []  # fmt: skip
+    finally:
+        bar.close()
+        moved = _absorb_parts(Path(job.out), row_log, job.settings, set(todo))  # also when some task failed
+    for result in results:
+        if result["error"]:
+            raise AonetError(result["error"])
+        skipped.update(result["skipped"])
+    rows.update(moved)
+    return len(shapes) - len(todo)
+
+
 def evaluate(
     meshes_dir: str | os.PathLike,
     data_root: str | os.PathLike,
@@ -344,6 +557,7 @@ def evaluate(
     overwrite: bool = False,
     skip_bad_gt: bool = False,
     progress: bool = True,
+    executor: Executor | None = None,
 ) -> dict[str, Any]:
     """Score the meshes of a split into `out_dir`: per_shape.csv (row by row), then summary.json and table.md.
 
@@ -369,6 +583,11 @@ def evaluate(
         skip_bad_gt: skip shapes whose ground truth is missing, corrupt or non-finite (listed in the summary under
             "skipped_bad_gt", in no mean) instead of stopping with an error.
         progress: show a progress bar.
+        executor: where the shapes are scored (`aonet.executors`): None or a "local" one: here, one by one; another
+            (Ray): batches of shapes as tasks (`aonet.shards`) on a shared filesystem, each appending its rows to
+            OUT/.parts/<task>/per_shape.csv, merged here into one per_shape.csv in the order of a local run. Rows,
+            summary.json and table.md equal a local run's but for the timings ("seconds", "seconds_per_shape");
+            the tasks get the paths made absolute, so messages naming a file name it so.
 
     Returns:
         the `summarize` dict, plus "meshes", "data", "split", "n_samples", "skipped_bad_gt" ({"synset/model":
@@ -380,10 +599,7 @@ def evaluate(
         OSError: `out_dir` cannot be created or written (raised before any shape is scored).
         Interrupted: on Ctrl-C, after the rows scored so far were saved (rerun to resume).
     """
-    from tqdm import tqdm
-
-    from aonet.data import ShapeNetDataset, load_sample_dir
-    from aonet.metrics import eval_mesh
+    from aonet.data import ShapeNetDataset
 
     check_options(n_samples, fscore_threshold)
     if not Path(meshes_dir).is_dir():
@@ -407,53 +623,18 @@ def evaluate(
                 "rerun with the same --categories / --limit / --split to resume, pass --overwrite to "
                 "start over, or choose another --out"
             )
-        resumed, iou_sum = 0, 0.0
-        bar = tqdm(shapes, desc="eval", unit="shape", disable=not progress, dynamic_ncols=True)
+        _absorb_parts(out, row_log, settings, selected, discard=overwrite)  # left by a killed sharded run
+        here = executor is None or executor.name == "local"
+        paths = [
+            str(p if here else Path(p).absolute()) for p in (meshes_dir, data_root, out)
+        ]  # tasks: any cwd
+        job = _ScoreJob(*paths, settings, n_samples, seed, fscore_threshold, skip_bad_gt)
         try:
-            for synset, model in bar:
-                t0 = time.perf_counter()
-                path = find_mesh(meshes_dir, synset, model)
-                data, digest, problem = _read_prediction(path)
-                previous = row_log.rows.get((synset, model))
-                if previous is not None and previous.get("mesh_sha1") == digest:
-                    rows[(synset, model)] = previous  # scored before, the same mesh
-                    resumed += 1
-                    iou_sum += previous["iou"]
-                    continue
-                model_dir = Path(data_root) / synset / model
-                try:
-                    gt = load_sample_dir(model_dir)
-                    _check_ground_truth(gt, model_dir)
-                except (AonetError, FileNotFoundError) as exc:
-                    if not skip_bad_gt:
-                        raise AonetError(
-                            f"bad ground truth: {exc} (--skip-bad-gt skips and lists such shapes)"
-                        ) from exc
-                    skipped[f"{synset}/{model}"] = str(exc)
-                    continue
-                mesh = None
-                if data is not None:
-                    mesh, problem = _load_prediction(path, data)
-                scores = eval_mesh(
-                    mesh,
-                    gt["pointcloud"],
-                    gt["normals"],
-                    gt["points"],
-                    gt["occupancies"],
-                    n_samples=n_samples,
-                    seed=seed,
-                    fscore_threshold=fscore_threshold,
-                    check_inputs=False,
-                )  # fmt: skip  (checked above: _check_ground_truth, _load_prediction)
-                rows[(synset, model)] = row_log.append({
-                    "synset": synset, "category": dataset.category_names.get(synset, synset), "model": model,
-                    "missing": path is None, "unreadable": bool(problem), "problem": " ".join(problem.split())[:300],
-                    **scores, "vertices": 0 if mesh is None else len(mesh.vertices),
-                    "faces": 0 if mesh is None else len(mesh.faces), "seconds": time.perf_counter() - t0,
-                    "mesh_sha1": digest,
-                })  # fmt: skip
-                iou_sum += rows[(synset, model)]["iou"]
-                bar.set_postfix(iou=f"{iou_sum / len(rows):.3f}")
+            if here:
+                resumed = _score_here(job, shapes, dataset.category_names, row_log, rows, skipped, progress)
+            else:
+                resumed = _score_sharded(executor, job, shapes, dataset.category_names, row_log, rows, skipped,
+                                         progress)  # fmt: skip
         except KeyboardInterrupt:
             raise Interrupted(
                 f"eval interrupted: {len(rows)} of {len(shapes)} shapes are in {row_log.csv_path}; "

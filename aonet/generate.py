@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import csv
 import os
+import shutil
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -23,6 +24,10 @@ from aonet.errors import AonetError
 from aonet.extract import ExtractOptions
 from aonet.fileio import atomic_write_json
 from aonet.meshio import write_off
+from aonet.shards import batch_label, batches, part_dir, task_progress
+
+if TYPE_CHECKING:
+    from aonet.executors import Executor
 
 TIMING_FIELDS = (
     "synset", "model", "vertices", "faces", "points_evaluated",
@@ -45,68 +50,55 @@ def _save_image(image: torch.Tensor, path: Path) -> None:
     Image.fromarray(array).save(path)
 
 
-def generate(
+def _load(
     run_dir: str | os.PathLike,
     data_root: str | os.PathLike,
-    split: str = "test",
-    out_dir: str | os.PathLike = "generation",
-    *,
-    categories: list[str] | str | None = None,
-    options: ExtractOptions | None = None,
-    device: str | torch.device | None = None,
-    limit: int | None = None,
-    overwrite: bool = False,
-    save_inputs: bool = True,
-    progress: bool = True,
-) -> dict[str, Any]:
-    """Reconstruct every shape of a split from its first view (view 000, as ONet's test protocol).
-
-    Args:
-        run_dir: run directory (or weights file) of a trained model (`aonet.load_model`).
-        data_root: dataset in ONet's layout; split: which `<split>.lst`.
-        out_dir: output folder (created).
-        categories: names or synsets to restrict to (default: all of the dataset).
-        options: extraction settings (default: ONet's, in fp32, so that scores do not depend on the hardware).
-        device: torch device (default: cuda > mps > cpu).
-        limit: only the first `limit` shapes of each category (for quick looks).
-        overwrite: regenerate meshes that already exist.
-        save_inputs: also write the input image of each shape.
-        progress: show a progress bar.
-
-    Returns:
-        summary dict (also written to out/generation.json): counts, mean seconds per mesh and per stage,
-        options, run, device.
-    """
-    from tqdm import tqdm
-
+    split: str,
+    categories: list[str] | str | None,
+    device: str | torch.device | None,
+) -> tuple[Any, Any, Any, torch.device]:
+    """(config, model on `device`, dataset of the split with view 000 of each shape, device) of a run."""
     from aonet.checkpoint import load_model, read_config
     from aonet.data import ShapeNetDataset
-    from aonet.device import select_device, synchronize
+    from aonet.device import select_device
 
-    options = options or ExtractOptions(bf16=False)
     cfg = read_config(run_dir)
     device = select_device(device)
     model = load_model(run_dir, device=device)
-    threshold = cfg.train.threshold if options.threshold is None else options.threshold
     dataset = ShapeNetDataset(
         data_root, split, categories, img_size=cfg.data.img_size, n_points=1, random_view=False
     )
-    indices = dataset.first_per_category(limit)
-    if not indices:
-        raise AonetError(f"{data_root}: split {split!r} has no shapes")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    return cfg, model, dataset, device
+
+
+def _start_timing_file(path: Path, overwrite: bool) -> None:
+    """Write the header of a generation.csv unless it has rows to keep (a rerun appends to it)."""
+    if overwrite or not path.is_file() or path.stat().st_size == 0:
+        with path.open("w", newline="") as f:
+            csv.DictWriter(f, fieldnames=TIMING_FIELDS).writeheader()
+
+
+def _generate_meshes(
+    model: Any,
+    dataset: Any,
+    indices: Any,
+    out: Path,
+    options: ExtractOptions,
+    threshold: float,
+    device: torch.device,
+    *,
+    overwrite: bool,
+    save_inputs: bool,
+    timing_file: Path,
+    bar: Any = None,
+) -> tuple[list[dict[str, Any]], int]:
+    """Mesh (and input image) of each dataset index in `indices` (iterated; a tqdm bar shows progress), each
+    timing row appended to `timing_file` as its mesh is written. Returns (timing rows, meshes kept as they were)."""
+    from aonet.device import synchronize
 
     rows: list[dict[str, Any]] = []
     skipped = 0
-    timing_file = (
-        out / "generation.csv"
-    )  # one row appended per mesh as it is written: a rerun keeps earlier rows
-    if overwrite or not timing_file.is_file() or timing_file.stat().st_size == 0:
-        with timing_file.open("w", newline="") as f:
-            csv.DictWriter(f, fieldnames=TIMING_FIELDS).writeheader()
-    bar = tqdm(indices, desc="generate", unit="mesh", disable=not progress, dynamic_ncols=True)
-    for idx in bar:
+    for idx in indices:
         synset, model_id = dataset.models[idx]
         target = mesh_path(out, synset, model_id)
         if target.exists() and not overwrite:
@@ -138,7 +130,176 @@ def generate(
             csv.DictWriter(f, fieldnames=TIMING_FIELDS).writerow(
                 {k: (f"{v:.6f}" if isinstance(v, float) else v) for k, v in row.items()}
             )
-        bar.set_postfix(mesh_s=f"{row['seconds_encode'] + row['seconds_extract']:.2f}", faces=len(mesh.faces))
+        if bar is not None:
+            bar.set_postfix(
+                mesh_s=f"{row['seconds_encode'] + row['seconds_extract']:.2f}", faces=len(mesh.faces)
+            )
+    return rows, skipped
+
+
+@dataclass(frozen=True)
+class _GenerateJob:
+    """What a generate task needs besides its shapes (picklable: sent to executor tasks)."""
+
+    run_dir: str
+    data_root: str
+    split: str
+    categories: list[str] | str | None
+    out: str
+    options: ExtractOptions
+    device: str  # as the task names it (Ray gives each GPU task its GPU as "cuda")
+    threads: int  # torch threads per task: its CPUs
+    overwrite: bool
+    save_inputs: bool
+
+
+def _generate_batch(task: tuple[_GenerateJob, int, list[int]]) -> dict[str, Any]:
+    """Executor task: the meshes of a batch of dataset indices into OUT (as `generate`), timing rows appended to
+    the task's own OUT/.parts/<index>/generation.csv. Returns {"rows": timing rows, "skipped": count}."""
+    from aonet import threads
+
+    job, index, batch = task
+    threads.set_threads(job.threads)
+    cfg, model, dataset, device = _load(job.run_dir, job.data_root, job.split, job.categories, job.device)
+    threshold = cfg.train.threshold if job.options.threshold is None else job.options.threshold
+    timing_file = part_dir(job.out, index) / "generation.csv"
+    timing_file.parent.mkdir(parents=True, exist_ok=True)
+    _start_timing_file(timing_file, overwrite=False)  # a retried task appends to its first attempt's rows
+    rows, skipped = _generate_meshes(
+        model, dataset, batch, Path(job.out), job.options, threshold, device,
+        overwrite=job.overwrite, save_inputs=job.save_inputs, timing_file=timing_file,
+    )  # fmt: skip
+    return {"rows": rows, "skipped": skipped}
+
+
+def _merge_timing_parts(out: Path, order: list[tuple[str, str]]) -> None:
+    """Append the timing rows that tasks left in OUT/.parts/*/generation.csv to OUT/generation.csv, in `order`
+    (a local run's; the last row of a shape written twice, none of shapes outside `order`), then delete the parts."""
+    root = part_dir(out)
+    if not root.is_dir():
+        return
+    found: dict[tuple[str, str], dict[str, str]] = {}
+    for path in sorted(root.glob("*/generation.csv")):
+        with path.open(newline="") as f:
+            for row in csv.DictReader(f):
+                if None not in row and None not in row.values():  # a line torn by a kill: its mesh is redone
+                    found[(row["synset"], row["model"])] = row
+    rank = {key: i for i, key in enumerate(order)}
+    with (out / "generation.csv").open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=TIMING_FIELDS)
+        for key in sorted((k for k in found if k in rank), key=rank.__getitem__):
+            writer.writerow(found[key])
+    shutil.rmtree(root, ignore_errors=True)
+
+
+def _task_device(device: str | torch.device | None) -> tuple[str, float]:
+    """(device named in the tasks, GPUs per task) for `device` as the user gave it: "auto" is resolved here; a
+    CUDA device becomes "cuda" with one GPU per task (Ray shows each task only its own GPU, as cuda:0)."""
+    from aonet.device import select_device
+
+    chosen = select_device(device) if device is None or str(device) == "auto" else torch.device(device)
+    return ("cuda", 1.0) if chosen.type == "cuda" else (str(chosen), 0.0)
+
+
+def _generate_sharded(
+    executor: Executor, job: _GenerateJob, dataset: Any, indices: list[int], gpus: float, progress: bool
+) -> tuple[list[dict[str, Any]], int]:
+    """The meshes of `indices` not there yet (unless `job.overwrite`), in batches as executor tasks
+    (`_generate_batch`); their timing rows then appended to OUT/generation.csv in the order of a local run.
+    Returns (timing rows in that order, meshes kept as they were)."""
+    from tqdm import tqdm
+
+    from aonet.executors import Resources
+
+    out = Path(job.out)
+    order = [dataset.models[i] for i in indices]
+    _merge_timing_parts(out, order)  # left by a killed sharded run: its meshes are there
+    todo = [i for i in indices if job.overwrite or not mesh_path(out, *dataset.models[i]).exists()]
+    groups = batches(todo)
+    labels = [batch_label(group, lambda i: "/".join(dataset.models[i])) for group in groups]
+    bar = tqdm(total=len(groups), desc=f"generate ({executor.name})", unit="task", disable=not progress,
+               dynamic_ncols=True)  # fmt: skip
+    try:
+        results = executor.map(_generate_batch, [(job, i, group) for i, group in enumerate(groups)],
+                               resources=Resources(cpus=job.threads, gpus=gpus), labels=labels,
+                               on_progress=task_progress(bar)) if groups else []  # fmt: skip
+    finally:
+        bar.close()
+        _merge_timing_parts(out, order)  # also when some task failed
+    rows = [row for result in results for row in result["rows"]]
+    return rows, len(indices) - len(todo) + sum(result["skipped"] for result in results)
+
+
+def generate(
+    run_dir: str | os.PathLike,
+    data_root: str | os.PathLike,
+    split: str = "test",
+    out_dir: str | os.PathLike = "generation",
+    *,
+    categories: list[str] | str | None = None,
+    options: ExtractOptions | None = None,
+    device: str | torch.device | None = None,
+    limit: int | None = None,
+    overwrite: bool = False,
+    save_inputs: bool = True,
+    progress: bool = True,
+    executor: Executor | None = None,
+) -> dict[str, Any]:
+    """Reconstruct every shape of a split from its first view (view 000, as ONet's test protocol).
+
+    Args:
+        run_dir: run directory (or weights file) of a trained model (`aonet.load_model`).
+        data_root: dataset in ONet's layout; split: which `<split>.lst`.
+        out_dir: output folder (created).
+        categories: names or synsets to restrict to (default: all of the dataset).
+        options: extraction settings (default: ONet's, in fp32, so that scores do not depend on the hardware).
+        device: torch device (default: cuda > mps > cpu).
+        limit: only the first `limit` shapes of each category (for quick looks).
+        overwrite: regenerate meshes that already exist.
+        save_inputs: also write the input image of each shape.
+        progress: show a progress bar.
+        executor: where the meshes are made (`aonet.executors`): None or a "local" one: here, one by one;
+            another (Ray): batches of shapes as tasks (`aonet.shards`) writing into OUT on a shared filesystem,
+            one CPU thread each (and one GPU each on CUDA), their timing rows merged into generation.csv in the
+            order of a local run. Meshes and input images are the same bytes as a local run's with the same
+            thread count; generation.json is equal but for the timings ("mean_seconds",
+            "mean_seconds_per_mesh"), and "threads" is the tasks' count.
+
+    Returns:
+        summary dict (also written to out/generation.json): counts, mean seconds per mesh and per stage,
+        options, run, device.
+    """
+    from tqdm import tqdm
+
+    options = options or ExtractOptions(bf16=False)
+    sharded = executor is not None and executor.name != "local"
+    if sharded:
+        task_device, gpus = _task_device(device)
+        cfg, _, dataset, device = _load(run_dir, data_root, split, categories, "cpu")  # checks the run here
+        device, threads = torch.device(task_device), 1
+    else:
+        cfg, model, dataset, device = _load(run_dir, data_root, split, categories, device)
+        threads = torch.get_num_threads()
+    threshold = cfg.train.threshold if options.threshold is None else options.threshold
+    indices = dataset.first_per_category(limit)
+    if not indices:
+        raise AonetError(f"{data_root}: split {split!r} has no shapes")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+
+    timing_file = (
+        out / "generation.csv"
+    )  # one row appended per mesh as it is written: a rerun keeps earlier rows
+    _start_timing_file(timing_file, overwrite)
+    if sharded:
+        paths = [str(Path(p).absolute()) for p in (run_dir, data_root, out)]  # the same in tasks of any cwd
+        job = _GenerateJob(paths[0], paths[1], split, categories, paths[2], options, task_device, threads,
+                           overwrite, save_inputs)  # fmt: skip
+        rows, skipped = _generate_sharded(executor, job, dataset, indices, gpus, progress)
+    else:
+        bar = tqdm(indices, desc="generate", unit="mesh", disable=not progress, dynamic_ncols=True)
+        rows, skipped = _generate_meshes(model, dataset, bar, out, options, threshold, device, overwrite=overwrite,
+                                         save_inputs=save_inputs, timing_file=timing_file, bar=bar)  # fmt: skip
 
     def mean(key: str) -> float | None:
         return float(np.mean([r[key] for r in rows])) if rows else None
@@ -148,7 +309,7 @@ def generate(
         "data": str(data_root),
         "split": split,
         "device": str(device),
-        "threads": torch.get_num_threads(),
+        "threads": threads,
         "options": {**asdict(options), "threshold": threshold},
         "generated": len(rows),
         "skipped_existing": skipped,

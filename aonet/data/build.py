@@ -21,7 +21,7 @@ import zlib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import trimesh
@@ -34,6 +34,9 @@ from aonet.errors import AonetError
 from aonet.fileio import atomic_write_text
 from aonet.geometry import inside, normalize_mesh, sample_surface
 from aonet.meshio import MESH_EXTENSIONS, MeshFileError, load_mesh
+
+if TYPE_CHECKING:
+    from aonet.executors import Executor
 
 #: preferred file names when a model folder holds several meshes (ShapeNetCore v2, v1)
 _PREFERRED_NAMES = ("model_normalized", "model")
@@ -429,8 +432,10 @@ def run_jobs(
     shard: tuple[int, int] = (0, 1),
     splits: Sequence[float] = (0.7, 0.1, 0.2),
     progress: bool = True,
+    executor: Executor | None = None,
 ) -> BuildSummary:
-    """Build this shard's unfinished jobs with `workers` processes, then rewrite metadata and split lists."""
+    """Build this shard's unfinished jobs with `workers` processes, or as batches of `executor` tasks, then rewrite
+    metadata and split lists."""
     from tqdm import tqdm
 
     start = time.perf_counter()
@@ -442,6 +447,13 @@ def run_jobs(
     todo = [j for j in mine if not (out / j.category / j.model).is_dir()]
     _remove_debris(out, todo)
     summary = BuildSummary(out=out, total=len(mine), skipped=len(mine) - len(todo))
+    if executor is not None and executor.name != "local":
+        try:
+            _build_sharded(executor, todo, out, settings, summary, progress)
+        finally:
+            _write_splits(out, jobs, settings.seed, splits)
+            summary.seconds = time.perf_counter() - start
+        return summary
     tasks = [(job, out, settings) for job in todo]
     bar = tqdm(total=len(tasks), desc="build-data", unit="shape", disable=not progress, dynamic_ncols=True)
     try:
@@ -456,6 +468,41 @@ def run_jobs(
         _write_splits(out, jobs, settings.seed, splits)
         summary.seconds = time.perf_counter() - start
     return summary
+
+
+def _build_batch(task: tuple[list[_Job], Path, BuildSettings]) -> list[tuple[_Job, str | None, float]]:
+    """Executor task: `_build_job` for each job of a batch, in order."""
+    jobs, out, settings = task
+    return [_build_job((job, out, settings)) for job in jobs]
+
+
+def _build_sharded(
+    executor: Executor,
+    todo: Sequence[_Job],
+    out: Path,
+    settings: BuildSettings,
+    summary: BuildSummary,
+    progress: bool,
+) -> None:
+    """Build `todo` in batches (`aonet.shards.batches`) as executor tasks writing into `out` (a filesystem every
+    worker sees); their outcomes are added to `summary` in the order of a sequential run."""
+    from tqdm import tqdm
+
+    from aonet.executors import Resources
+    from aonet.shards import batch_label, batches, task_progress
+
+    groups = batches(list(todo))
+    out = out.absolute()  # the same folder in tasks of any working directory
+    bar = tqdm(total=len(groups), desc=f"build-data ({executor.name})", unit="task", disable=not progress,
+               dynamic_ncols=True)  # fmt: skip
+    try:
+        results = executor.map(
+            _build_batch, [(group, out, settings) for group in groups], resources=Resources(cpus=1),
+            labels=[batch_label(group, lambda job: job.label) for group in groups], on_progress=task_progress(bar),
+        ) if groups else []  # fmt: skip
+    finally:
+        bar.close()
+    _collect((outcome for result in results for outcome in result), summary, None)
 
 
 def _remove_debris(out: Path, jobs: Sequence[_Job]) -> None:
@@ -479,8 +526,10 @@ def _collect(results, summary: BuildSummary, bar) -> None:
             summary.built += 1
         else:
             summary.failed.append((job.label, reason))
-            bar.set_postfix(failed=len(summary.failed))
-        bar.update()
+            if bar is not None:
+                bar.set_postfix(failed=len(summary.failed))
+        if bar is not None:
+            bar.update()
 
 
 def build_dataset(
@@ -493,6 +542,7 @@ def build_dataset(
     shard: tuple[int, int] = (0, 1),
     splits: Sequence[float] = (0.7, 0.1, 0.2),
     progress: bool = True,
+    executor: Executor | None = None,
 ) -> BuildSummary:
     """Build ONet's layout at `out` from a folder or list file of meshes (see `collect_meshes`).
 
@@ -505,6 +555,9 @@ def build_dataset(
         settings: what to write per shape, and the input meshes' up axis (default: ONet's, `BuildSettings()`).
         category: category of mesh files lying directly in a `meshes` folder or of list lines without one.
         workers: processes. shard: (i, n). splits: train/val/test fractions. progress: show a progress bar.
+        executor: None or a "local" `aonet.executors` executor: `workers` processes here; another (Ray): the
+            shapes in batches as its tasks (one CPU each), on a filesystem every worker sees. The shape folders
+            are the same bytes either way; metadata and split lists are written here, at the start and the end.
 
     Returns:
         BuildSummary (failed meshes named with their reasons).
@@ -515,9 +568,8 @@ def build_dataset(
     entries = collect_meshes(meshes, category, ignored)
     jobs = [_Job(cat, model, str(path)) for cat, model, path in entries]
     names = {cat: NAMES.get(cat, cat) for cat, _, _ in entries}
-    summary = run_jobs(
-        jobs, out, settings, names=names, workers=workers, shard=shard, splits=splits, progress=progress
-    )
+    summary = run_jobs(jobs, out, settings, names=names, workers=workers, shard=shard, splits=splits,
+                       progress=progress, executor=executor)  # fmt: skip
     summary.ignored = ignored
     return summary
 
@@ -532,6 +584,7 @@ def build_synthetic(
     shard: tuple[int, int] = (0, 1),
     splits: Sequence[float] = (0.7, 0.1, 0.2),
     progress: bool = True,
+    executor: Executor | None = None,
 ) -> BuildSummary:
     """Build the procedural 13-category set (`aonet.data.synthetic`) into ONet's layout at `out`.
 
@@ -557,9 +610,8 @@ def build_synthetic(
             raise AonetError(f"no synthetic family for category {cat!r}: choose from {', '.join(FAMILIES)}")
         names[synset] = name
         jobs += [_Job(synset, f"{name}_{j:04d}", f"synthetic:{name}:{j}") for j in range(shapes_per_category)]
-    return run_jobs(
-        jobs, out, settings, names=names, workers=workers, shard=shard, splits=splits, progress=progress
-    )
+    return run_jobs(jobs, out, settings, names=names, workers=workers, shard=shard, splits=splits,
+                    progress=progress, executor=executor)  # fmt: skip
 
 
 def _check_settings(settings: BuildSettings) -> None:
