@@ -269,3 +269,43 @@ def extract_options(args: argparse.Namespace) -> Any:
         chunk=args.chunk,
         compile=args.compile,
     )
+
+
+EXECUTORS = ("local", "ray")
+"""`--executor` choices of build-data, generate and eval."""
+
+
+def add_executor(p: argparse.ArgumentParser) -> None:
+    """`--executor {local,ray}` and `--address ADDR`: where a command's tasks run (`aonet.executors`)."""
+    g = p.add_argument_group("scaling out (Ray; pip install 'aonet[cluster]')")
+    g.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="local",
+        help="local: in this process (default); ray: batches of shapes as Ray tasks, on a filesystem every "
+        "worker sees, merged here into the files a local run writes",
+    )
+    g.add_argument(
+        "--address",
+        metavar="ADDR",
+        help="with --executor ray: the Ray cluster to join (auto: the one `ray start` runs on this machine; "
+        "host:port; default: start a Ray instance on this machine)",
+    )
+
+
+def executor_from_args(args: argparse.Namespace) -> Any:
+    """The `aonet.executors` executor that `add_executor`'s flags ask for: None for local (the command runs as it
+    always did), else `aonet.executors.make_executor` (Ray imported and joined now, before any work).
+
+    Raises:
+        AonetError: --address without --executor ray; Ray asked for but not installed (one line saying how).
+    """
+    from aonet.errors import AonetError
+
+    if args.executor == "local":
+        if args.address is not None:
+            raise AonetError(f"--address {args.address}: only with --executor ray")
+        return None
+    from aonet.executors import make_executor as make
+
+    return make(args.executor, address=args.address)

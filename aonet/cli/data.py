@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from aonet.cli.args import comma_list, float_range, name_list, non_negative_int, positive_int
+from aonet.cli.args import (
+    add_executor,
+    comma_list,
+    executor_from_args,
+    float_range,
+    name_list,
+    non_negative_int,
+    positive_int,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -68,9 +76,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=(0.7, 0.1, 0.2),
         help="train,val,test fractions (default 0.7,0.1,0.2)",
     )
-    p.add_argument("--workers", type=positive_int, default=1, help="worker processes (default 1)")
+    p.add_argument(
+        "--workers", type=positive_int, default=1, help="worker processes (default 1; --executor local only)"
+    )
     p.add_argument("--shard", default="0/1", metavar="I/N", help="build only shard I of N (e.g. 0/4)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_executor(p)
     p.set_defaults(func=run_build_data)
 
 
@@ -78,6 +89,8 @@ def run_build_data(args: argparse.Namespace) -> int:
     from aonet.data.build import BuildSettings, build_dataset, build_synthetic, parse_shard
     from aonet.errors import EXIT_OK, EXIT_PARTIAL
 
+    executor = executor_from_args(args)
+    shard = parse_shard(args.shard)
     settings = BuildSettings(
         n_points=args.points,
         n_surface=args.surface_points,
@@ -89,9 +102,10 @@ def run_build_data(args: argparse.Namespace) -> int:
     )
     common = dict(
         workers=args.workers,
-        shard=parse_shard(args.shard),
+        shard=shard,
         splits=tuple(args.split),
         progress=not args.no_progress,
+        executor=executor,
     )
     if args.synthetic:
         summary = build_synthetic(args.out, args.categories, args.shapes_per_category, settings, **common)

@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import argparse
 
-from aonet.cli.args import add_device, add_extract, extract_options, name_list, non_negative_int, positive_int
+from aonet.cli.args import (
+    add_device,
+    add_executor,
+    add_extract,
+    executor_from_args,
+    extract_options,
+    name_list,
+    non_negative_int,
+    positive_int,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -24,6 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="regenerate meshes that already exist")
     p.add_argument("--no-inputs", action="store_true", help="do not write the input images")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_executor(p)
     p.set_defaults(func=run_generate)
 
     p = subparsers.add_parser(
@@ -70,6 +80,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="skip shapes whose ground truth is missing, corrupt or non-finite (listed in summary.json, in "
         "no mean) instead of stopping with an error",
     )
+    add_executor(p)
     p.set_defaults(func=run_eval)
 
 
@@ -77,9 +88,11 @@ def run_generate(args: argparse.Namespace) -> int:
     from aonet.generate import generate
 
     options = extract_options(args)
+    executor = executor_from_args(args)
     summary = generate(
         args.run, args.data, args.split, args.out, categories=args.categories, options=options, device=args.device,
         limit=args.limit, overwrite=args.overwrite, save_inputs=not args.no_inputs, progress=not args.no_progress,
+        executor=executor,
     )  # fmt: skip
     per_mesh = summary["mean_seconds_per_mesh"]
     timing = f", {per_mesh:.2f} s per mesh (encode + extract)" if per_mesh is not None else ""
@@ -94,10 +107,11 @@ def run_eval(args: argparse.Namespace) -> int:
     from aonet.errors import EXIT_OK, EXIT_PARTIAL
     from aonet.evaluate import evaluate
 
+    executor = executor_from_args(args)
     summary = evaluate(
         args.meshes, args.data, args.split, args.out, categories=args.categories, n_samples=args.n_samples,
         seed=args.seed, fscore_threshold=args.fscore_threshold, bootstrap=args.bootstrap, limit=args.limit,
-        overwrite=args.overwrite, skip_bad_gt=args.skip_bad_gt, progress=not args.no_progress,
+        overwrite=args.overwrite, skip_bad_gt=args.skip_bad_gt, progress=not args.no_progress, executor=executor,
     )  # fmt: skip
     print((Path(args.out) / "table.md").read_text(), end="")
     listed = (("missing meshes (scored as empty)", summary["missing"]),
