@@ -127,6 +127,11 @@ E2E: dict[str, set[str] | None] = {
     "test_threads": {"test_cli_sets_the_policy_before_torch_loads"},
     "test_reconstruct": {"test_keep_freed_memory"},
     "test_mise": {"test_mise_is_model_free"},
+    "test_scaleout": {  # a local Ray cluster
+        "test_ray_build_data_is_byte_identical_to_local",
+        "test_ray_generate_equals_local",
+        "test_ray_eval_equals_local",
+    },
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""
 

@@ -295,17 +295,14 @@ def add_executor(p: argparse.ArgumentParser) -> None:
 
 def executor_from_args(args: argparse.Namespace) -> Any:
     """The `aonet.executors` executor that `add_executor`'s flags ask for: None for local (the command runs as it
-    always did), else `aonet.executors.make_executor` (Ray imported and joined now, before any work).
+    always did), else `aonet.executors.make_executor`'s (Ray imported and joined now, before any work; close it
+    when done, e.g. `with executor:`).
 
     Raises:
         AonetError: --address without --executor ray; Ray asked for but not installed (one line saying how).
     """
-    from aonet.errors import AonetError
-
-    if args.executor == "local":
-        if args.address is not None:
-            raise AonetError(f"--address {args.address}: only with --executor ray")
+    if args.executor == "local" and args.address is None:
         return None
-    from aonet.executors import make_executor as make
+    from aonet.executors import make_executor
 
-    return make(args.executor, address=args.address)
+    return make_executor(args.executor, address=args.address)

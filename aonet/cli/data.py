@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 from aonet.cli.args import (
     add_executor,
@@ -107,9 +108,10 @@ def run_build_data(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         executor=executor,
     )
-    if args.synthetic:
-        summary = build_synthetic(args.out, args.categories, args.shapes_per_category, settings, **common)
-    else:
-        summary = build_dataset(args.meshes, args.out, settings, category=args.category, **common)
+    with executor or contextlib.nullcontext():
+        if args.synthetic:
+            summary = build_synthetic(args.out, args.categories, args.shapes_per_category, settings, **common)
+        else:
+            summary = build_dataset(args.meshes, args.out, settings, category=args.category, **common)
     print(summary.report())
     return EXIT_PARTIAL if summary.failed else EXIT_OK  # the summary above names every failed shape

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 
 from aonet.cli.args import (
     add_device,
@@ -89,11 +90,12 @@ def run_generate(args: argparse.Namespace) -> int:
 
     options = extract_options(args)
     executor = executor_from_args(args)
-    summary = generate(
-        args.run, args.data, args.split, args.out, categories=args.categories, options=options, device=args.device,
-        limit=args.limit, overwrite=args.overwrite, save_inputs=not args.no_inputs, progress=not args.no_progress,
-        executor=executor,
-    )  # fmt: skip
+    with executor or contextlib.nullcontext():
+        summary = generate(
+            args.run, args.data, args.split, args.out, categories=args.categories, options=options,
+            device=args.device, limit=args.limit, overwrite=args.overwrite, save_inputs=not args.no_inputs,
+            progress=not args.no_progress, executor=executor,
+        )  # fmt: skip
     per_mesh = summary["mean_seconds_per_mesh"]
     timing = f", {per_mesh:.2f} s per mesh (encode + extract)" if per_mesh is not None else ""
     print(f"generated {summary['generated']} meshes ({summary['skipped_existing']} already there, "
@@ -108,11 +110,13 @@ def run_eval(args: argparse.Namespace) -> int:
     from aonet.evaluate import evaluate
 
     executor = executor_from_args(args)
-    summary = evaluate(
-        args.meshes, args.data, args.split, args.out, categories=args.categories, n_samples=args.n_samples,
-        seed=args.seed, fscore_threshold=args.fscore_threshold, bootstrap=args.bootstrap, limit=args.limit,
-        overwrite=args.overwrite, skip_bad_gt=args.skip_bad_gt, progress=not args.no_progress, executor=executor,
-    )  # fmt: skip
+    with executor or contextlib.nullcontext():
+        summary = evaluate(
+            args.meshes, args.data, args.split, args.out, categories=args.categories, n_samples=args.n_samples,
+            seed=args.seed, fscore_threshold=args.fscore_threshold, bootstrap=args.bootstrap, limit=args.limit,
+            overwrite=args.overwrite, skip_bad_gt=args.skip_bad_gt, progress=not args.no_progress,
+            executor=executor,
+        )  # fmt: skip
     print((Path(args.out) / "table.md").read_text(), end="")
     listed = (("missing meshes (scored as empty)", summary["missing"]),
               ("bad meshes (scored as empty)", [f"{k} ({v})" for k, v in summary["bad_predictions"].items()]),

@@ -8,7 +8,9 @@ self-intersecting meshes); ``pointcloud.npz`` (area-weighted surface samples wit
 ``img_choy2016/`` (Choy-style renders + ``cameras.npz``, whose world_mat acts on the input mesh's frame as in
 ONet's release; see `write_shape`). Each shape folder is built in a temporary folder and
 renamed into place, so an interrupted run resumes by skipping the folders that exist; ``shard=(i, n)`` takes
-every n-th shape so a cluster can split a collection. Bad meshes are reported in the summary, never fatal.
+every n-th shape so a cluster can split a collection by hand, and an executor (`aonet.executors`, e.g. Ray) sends
+the shapes out as batched tasks into a folder every worker sees. Bad meshes are reported in the summary, never
+fatal.
 """
 
 from __future__ import annotations
