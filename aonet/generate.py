@@ -113,10 +113,12 @@ def _generate_meshes(
         t2 = time.perf_counter()
         mesh, stats = options.extract(model, code, tau=threshold, device=device)
         t3 = time.perf_counter()
+        if (
+            save_inputs
+        ):  # before the mesh, whose file marks the shape done (a killed worker's shape is redone)
+            _save_image(item["image"], out / "input" / synset / f"{model_id}.png")
         target.parent.mkdir(parents=True, exist_ok=True)
         write_off(mesh, target)
-        if save_inputs:
-            _save_image(item["image"], out / "input" / synset / f"{model_id}.png")
         seconds = stats["seconds"]
         row = {
             "synset": synset, "model": model_id, "vertices": len(mesh.vertices), "faces": len(mesh.faces),
@@ -192,13 +194,27 @@ def _merge_timing_parts(out: Path, order: list[tuple[str, str]]) -> None:
     shutil.rmtree(root, ignore_errors=True)
 
 
-def _task_device(device: str | torch.device | None) -> tuple[str, float]:
-    """(device named in the tasks, GPUs per task) for `device` as the user gave it: "auto" is resolved here; a
-    CUDA device becomes "cuda" with one GPU per task (Ray shows each task only its own GPU, as cuda:0)."""
-    from aonet.device import select_device
+def _task_device(device: str | torch.device | None, executor: Executor) -> tuple[str, float]:
+    """(device named in the tasks, GPUs per task) for `device` as the user gave it. "auto": CUDA when the
+    executor's cluster has GPUs (`cluster_gpus`; else when this machine has one), else the CPU. A CUDA device
+    becomes "cuda" with one GPU per task (Ray shows each task only its own GPU, as cuda:0).
 
-    chosen = select_device(device) if device is None or str(device) == "auto" else torch.device(device)
-    return ("cuda", 1.0) if chosen.type == "cuda" else (str(chosen), 0.0)
+    Raises:
+        AonetError: a CUDA device asked for on a cluster without GPUs (its tasks would wait forever).
+    """
+    cluster_gpus = getattr(executor, "cluster_gpus", None)
+    gpus = cluster_gpus() if cluster_gpus is not None else float(torch.cuda.device_count())
+    if device is None or str(device) == "auto":
+        return ("cuda", 1.0) if gpus > 0 else ("cpu", 0.0)
+    try:
+        chosen = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise AonetError(f"unknown device {device!r} ({exc})") from None
+    if chosen.type != "cuda":
+        return str(chosen), 0.0
+    if gpus <= 0:
+        raise AonetError(f"--device {device}: the {executor.name} cluster has no GPUs (use --device cpu)")
+    return "cuda", 1.0
 
 
 def _generate_sharded(
@@ -274,7 +290,7 @@ def generate(
     options = options or ExtractOptions(bf16=False)
     sharded = executor is not None and executor.name != "local"
     if sharded:
-        task_device, gpus = _task_device(device)
+        task_device, gpus = _task_device(device, executor)
         cfg, _, dataset, device = _load(run_dir, data_root, split, categories, "cpu")  # checks the run here
         device, threads = torch.device(task_device), 1
     else:

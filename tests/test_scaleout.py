@@ -239,6 +239,32 @@ def test_sharded_build_is_byte_identical_to_local(synthetic_data, tmp_path, two_
     assert (again.built, again.skipped) == (0, 6) and files(tmp_path) == files(reference)
 
 
+def test_generate_tasks_get_the_clusters_device():
+    """auto follows the cluster's GPUs, one per task; CUDA on a cluster without GPUs is refused (it would wait
+    forever), naming the option."""
+    from aonet.errors import AonetError
+    from aonet.generate import _task_device
+
+    class Cluster(LastFirst):
+        def __init__(self, gpus: float):
+            super().__init__()
+            self.gpus = gpus
+
+        def cluster_gpus(self) -> float:
+            return self.gpus
+
+    assert _task_device("auto", Cluster(2)) == ("cuda", 1.0) and _task_device(None, Cluster(0)) == (
+        "cpu",
+        0.0,
+    )
+    assert _task_device("cuda:1", Cluster(4)) == ("cuda", 1.0) and _task_device("cpu", Cluster(4)) == (
+        "cpu",
+        0.0,
+    )
+    with pytest.raises(AonetError, match="--device cuda: the last-first cluster has no GPUs"):
+        _task_device("cuda", Cluster(0))
+
+
 @pytest.mark.parametrize(
     "argv",
     [
