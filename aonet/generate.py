@@ -50,6 +50,15 @@ def _save_image(image: torch.Tensor, path: Path) -> None:
     Image.fromarray(array).save(path)
 
 
+def _dataset(cfg: Any, data_root: str | os.PathLike, split: str, categories: list[str] | str | None) -> Any:
+    """The split as the run sees it: view 000 of each shape at the run's image size."""
+    from aonet.data import ShapeNetDataset
+
+    return ShapeNetDataset(
+        data_root, split, categories, img_size=cfg.data.img_size, n_points=1, random_view=False
+    )
+
+
 def _load(
     run_dir: str | os.PathLike,
     data_root: str | os.PathLike,
@@ -57,25 +66,27 @@ def _load(
     categories: list[str] | str | None,
     device: str | torch.device | None,
 ) -> tuple[Any, Any, Any, torch.device]:
-    """(config, model on `device`, dataset of the split with view 000 of each shape, device) of a run."""
+    """(config, model on `device`, `_dataset`, device) of a run."""
     from aonet.checkpoint import load_model, read_config
-    from aonet.data import ShapeNetDataset
     from aonet.device import select_device
 
     cfg = read_config(run_dir)
     device = select_device(device)
     model = load_model(run_dir, device=device)
-    dataset = ShapeNetDataset(
-        data_root, split, categories, img_size=cfg.data.img_size, n_points=1, random_view=False
-    )
-    return cfg, model, dataset, device
+    return cfg, model, _dataset(cfg, data_root, split, categories), device
 
 
 def _start_timing_file(path: Path, overwrite: bool) -> None:
-    """Write the header of a generation.csv unless it has rows to keep (a rerun appends to it)."""
-    if overwrite or not path.is_file() or path.stat().st_size == 0:
+    """Write the header of a generation.csv unless it has rows to keep (a rerun appends to them; a last line torn
+    by a kill is dropped first, its mesh not being there)."""
+    data = b"" if overwrite or not path.is_file() else path.read_bytes()
+    complete = data[: data.rfind(b"\n") + 1]
+    if not complete:
         with path.open("w", newline="") as f:
             csv.DictWriter(f, fieldnames=TIMING_FIELDS).writeheader()
+    elif complete != data:
+        with path.open("r+b") as f:
+            f.truncate(len(complete))
 
 
 def _generate_meshes(
@@ -229,6 +240,8 @@ def _generate_sharded(
 
     out = Path(job.out)
     order = [dataset.models[i] for i in indices]
+    if job.overwrite:
+        shutil.rmtree(part_dir(out), ignore_errors=True)
     _merge_timing_parts(out, order)  # left by a killed sharded run: its meshes are there
     todo = [i for i in indices if job.overwrite or not mesh_path(out, *dataset.models[i]).exists()]
     groups = batches(todo)
@@ -290,9 +303,12 @@ def generate(
     options = options or ExtractOptions(bf16=False)
     sharded = executor is not None and executor.name != "local"
     if sharded:
+        from aonet.checkpoint import load_model, read_config
+
         task_device, gpus = _task_device(device, executor)
-        cfg, _, dataset, device = _load(run_dir, data_root, split, categories, "cpu")  # checks the run here
-        device, threads = torch.device(task_device), 1
+        cfg = read_config(run_dir)
+        load_model(run_dir, device="cpu")  # a bad run fails here, once, not in every task
+        dataset, device, threads = _dataset(cfg, data_root, split, categories), torch.device(task_device), 1
     else:
         cfg, model, dataset, device = _load(run_dir, data_root, split, categories, device)
         threads = torch.get_num_threads()

@@ -131,6 +131,7 @@ E2E: dict[str, set[str] | None] = {
         "test_ray_build_data_is_byte_identical_to_local",
         "test_ray_generate_equals_local",
         "test_ray_eval_equals_local",
+        "test_ray_eval_worker_killed_mid_task_is_retried_and_equal",
     },
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""

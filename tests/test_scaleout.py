@@ -10,7 +10,10 @@ import csv
 import json
 import os
 import pickle
+import signal
 import sys
+import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -239,6 +242,25 @@ def test_sharded_build_is_byte_identical_to_local(synthetic_data, tmp_path, two_
     assert (again.built, again.skipped) == (0, 6) and files(tmp_path) == files(reference)
 
 
+def test_timing_file_drops_a_line_torn_by_a_kill(tmp_path):
+    """A generate (or a task of one) killed while appending a row: the rerun cuts the torn line before appending."""
+    from aonet.generate import _start_timing_file
+
+    path = tmp_path / "generation.csv"
+    _start_timing_file(path, overwrite=False)
+    header = path.read_bytes()
+    assert header.startswith(b"synset,model,") and header.endswith(b"\r\n")
+    path.write_bytes(header + b"03001627,chair_0000,12\r\n" + b"03001627,chair_00")
+    _start_timing_file(path, overwrite=False)
+    assert path.read_bytes() == header + b"03001627,chair_0000,12\r\n"
+    path.write_bytes(b"synset,mo")  # torn header
+    _start_timing_file(path, overwrite=False)
+    assert path.read_bytes() == header
+    path.write_bytes(header + b"03001627,chair_0000,12\r\n")
+    _start_timing_file(path, overwrite=True)
+    assert path.read_bytes() == header
+
+
 def test_generate_tasks_get_the_clusters_device():
     """auto follows the cluster's GPUs, one per task; CUDA on a cluster without GPUs is refused (it would wait
     forever), naming the option."""
@@ -336,3 +358,49 @@ def test_ray_eval_equals_local(ray_cluster, tiny_data, local, tmp_path):
     assert main([*argv, *flags, "--executor", "ray", "--no-progress"]) == 0
     assert_same_eval(out, local["eval"])
     assert os.environ.get("AONET_THREADS")  # conftest's, untouched
+
+
+def _holder(path: Path) -> int | None:
+    """The id of a process that has `path` open (Linux /proc), or None."""
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+            if any(os.readlink(f"/proc/{pid}/fd/{fd}") == str(path) for fd in fds):
+                return int(pid)
+        except OSError:  # gone, or not ours
+            continue
+    return None
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="finds the worker through /proc")
+def test_ray_eval_worker_killed_mid_task_is_retried_and_equal(
+    ray_cluster, tiny_data, local, tmp_path, monkeypatch
+):
+    """SIGKILL to the worker process of a task after it scored its first shape: Ray runs the task again, which
+    resumes its part, and the merged result still equals the local run's."""
+    from aonet.executors import make_executor
+
+    monkeypatch.setattr(aonet.shards, "MIN_TASKS", 1)  # one task of the 4 shapes
+    out = tmp_path / "eval"
+    part = aonet.shards.part_dir(out, 0) / "per_shape.csv"
+    killed: list[int] = []
+    stop = threading.Event()
+
+    def kill_after_one_row() -> None:
+        while not stop.is_set() and not killed:
+            if (
+                part.is_file() and part.read_text().count("\n") >= 2 and (pid := _holder(part))
+            ):  # header + a row
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+            time.sleep(0.005)
+
+    killer = threading.Thread(target=kill_after_one_row, daemon=True)
+    killer.start()
+    try:
+        evaluate(local["gen"], tiny_data, SPLIT, out, progress=False, executor=make_executor("ray"), **EVAL)
+    finally:
+        stop.set()
+        killer.join()
+    assert killed, "the task ended before its worker could be killed"
+    assert_same_eval(out, local["eval"])
