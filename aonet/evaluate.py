@@ -538,6 +538,11 @@ def _score_sharded(
         if result["error"]:
             raise AonetError(result["error"])
         skipped.update(result["skipped"])
+    lost = [f"{s}/{m}" for s, m in todo if (s, m) not in moved and f"{s}/{m}" not in skipped]
+    if lost:  # e.g. a part that could not be read back (its warning above): never a summary missing shapes
+        raise AonetError(
+            f"{len(lost)} shapes scored by no task (e.g. {lost[0]}); rerun the same command to score them"
+        )
     rows.update(moved)
     return len(shapes) - len(todo)
 

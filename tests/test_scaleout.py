@@ -203,6 +203,30 @@ def test_sharded_eval_resumes_what_a_killed_or_interrupted_run_scored(
     assert sum(len(item[2]) for item in executor.calls[0][1]) == 3
 
 
+def test_sharded_eval_bad_ground_truth_as_local(tiny_data, local, tmp_path, two_per_task):
+    """The same error as a local run for a corrupt points.npz; with skip_bad_gt the same summary."""
+    import shutil
+
+    from aonet.errors import AonetError
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_data, data)
+    synset, model = tiny_dataset_models(data)[2]
+    (data / synset / model / "points.npz").write_bytes(b"not a zip")
+    messages = []
+    for name, executor in (("local", None), ("sharded", LastFirst())):
+        with pytest.raises(AonetError) as error:
+            evaluate(local["gen"], data, SPLIT, tmp_path / name, progress=False, executor=executor, **EVAL)
+        messages.append(str(error.value))
+        evaluate(local["gen"], data, SPLIT, tmp_path / name, progress=False, executor=executor, skip_bad_gt=True,
+                 overwrite=True, **EVAL)  # fmt: skip
+    assert messages[0] == messages[1] and "points.npz" in messages[0]
+    assert_same_eval(tmp_path / "sharded", tmp_path / "local")
+    assert list(json.loads((tmp_path / "local" / "summary.json").read_text())["skipped_bad_gt"]) == [
+        f"{synset}/{model}"
+    ]
+
+
 def test_sharded_generate_equals_local_and_resumes(tiny_data, run, local, tmp_path, two_per_task):
     from aonet.generate import _generate_batch
 
