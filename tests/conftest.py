@@ -113,6 +113,12 @@ E2E: dict[str, set[str] | None] = {
         "test_generate_and_eval_untrained_end_to_end",
         "test_generate_and_eval_briefly_trained",
     },
+    "test_scaleout": {  # a local Ray cluster
+        "test_ray_build_data_is_byte_identical_to_local",
+        "test_ray_generate_equals_local",
+        "test_ray_eval_equals_local",
+        "test_ray_eval_worker_killed_mid_task_is_retried_and_equal",
+    },
     "test_router": {  # router training runs
         "test_train_router_cli_reports_per_category_accuracy",
         "test_router_learns_synthetic_categories",
@@ -127,12 +133,6 @@ E2E: dict[str, set[str] | None] = {
     "test_threads": {"test_cli_sets_the_policy_before_torch_loads"},
     "test_reconstruct": {"test_keep_freed_memory"},
     "test_mise": {"test_mise_is_model_free"},
-    "test_scaleout": {  # a local Ray cluster
-        "test_ray_build_data_is_byte_identical_to_local",
-        "test_ray_generate_equals_local",
-        "test_ray_eval_equals_local",
-        "test_ray_eval_worker_killed_mid_task_is_retried_and_equal",
-    },
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""
 
