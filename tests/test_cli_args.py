@@ -136,3 +136,30 @@ def test_foreground_ratio_zero_keeps_the_framing_and_unset_is_the_library_defaul
     }
     assert ratio == {"unset": DEFAULT_FOREGROUND_RATIO, "0": None, "0.6": 0.6}
     assert ImageOptions(foreground_ratio=0).foreground_ratio is None  # the rule lives in the library
+
+
+@pytest.mark.parametrize(("name", "code"), [("SIGUSR1", 75), ("SIGTERM", 143)])
+def test_a_signal_outside_training_ends_the_command_with_its_exit_code(monkeypatch, capsys, name, code):
+    """SIGUSR1 / SIGTERM to a non-training command (build-data here) exit 75 / 143 with one line (SLURM requeues
+    on 75); the handlers are the defaults again afterwards."""
+    import os
+    import signal
+    import time
+
+    import aonet.cli.data
+    from aonet.cli import main
+
+    reached = []
+
+    def command(args):
+        os.kill(os.getpid(), getattr(signal, name))
+        time.sleep(5)  # the handler raises before this ends
+        reached.append(True)
+        return 0
+
+    monkeypatch.setattr(aonet.cli.data, "run_build_data", command)
+    t0 = time.monotonic()
+    assert main(["build-data", "--synthetic", "--out", "unused"]) == code
+    assert time.monotonic() - t0 < 4 and not reached
+    assert f"stopped by {name}" in capsys.readouterr().err
+    assert signal.getsignal(getattr(signal, name)) is signal.SIG_DFL

@@ -7,9 +7,12 @@ Heavy imports (torch, trimesh) happen inside the command functions so `aonet --h
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import pkgutil
+import signal
 import sys
+from collections.abc import Iterator
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,6 +41,39 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """SIGTERM / SIGUSR1 end a command like Ctrl-C does (`Interrupted`: exit 143 / 75), not silently.
+
+    Every long command keeps its finished work on disk (meshes, rows, shapes, cells) and goes on where it stopped
+    when run again, so a cluster job that requeues on exit 75 (SLURM's `--signal=USR1@...`) resumes. Training
+    takes the two signals over while it runs (`aonet.training.signals.StopSignals`: finish the step, save, exit);
+    its handlers put these back. Only signals still at their default action are taken (main thread only); the
+    previous handlers are restored on exit, so in-process callers (tests) keep theirs.
+    """
+    from aonet.errors import EXIT_REQUEUE, EXIT_SIGTERM, Interrupted
+
+    codes = {"SIGTERM": EXIT_SIGTERM, "SIGUSR1": EXIT_REQUEUE}
+
+    def stop(signum: int, frame: object) -> None:
+        name = signal.Signals(signum).name
+        raise Interrupted(
+            f"stopped by {name}; finished work is kept, run the same command to go on", codes[name]
+        )
+
+    previous = {}
+    for name in codes:
+        sig = getattr(signal, name, None)  # no SIGUSR1 on Windows
+        if sig is not None and signal.getsignal(sig) is signal.SIG_DFL:
+            with contextlib.suppress(ValueError):  # not the main thread
+                previous[sig] = signal.signal(sig, stop)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -53,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     threads.configure_process(args.threads)
 
     try:
-        return int(args.func(args) or 0)
+        with stop_on_signals():
+            return int(args.func(args) or 0)
     except (AonetError, FileNotFoundError) as exc:  # bad input; a missing input file is one too
         if args.verbose:
             raise
