@@ -158,8 +158,13 @@ def test_a_signal_outside_training_ends_the_command_with_its_exit_code(monkeypat
         return 0
 
     monkeypatch.setattr(aonet.cli.data, "run_build_data", command)
-    t0 = time.monotonic()
-    assert main(["build-data", "--synthetic", "--out", "unused"]) == code
-    assert time.monotonic() - t0 < 4 and not reached
-    assert f"stopped by {name}" in capsys.readouterr().err
-    assert signal.getsignal(getattr(signal, name)) is signal.SIG_DFL
+    sig = getattr(signal, name)
+    before = signal.signal(sig, signal.SIG_DFL)  # as in a fresh process (an in-process Ray may have set one)
+    try:
+        t0 = time.monotonic()
+        assert main(["build-data", "--synthetic", "--out", "unused"]) == code
+        assert time.monotonic() - t0 < 4 and not reached
+        assert f"stopped by {name}" in capsys.readouterr().err
+        assert signal.getsignal(sig) is signal.SIG_DFL
+    finally:
+        signal.signal(sig, before)
