@@ -12,8 +12,9 @@ What it does (every stage resumes if --out is reused: finished cells are kept in
      and 30k surface points;
   2. trains ONE all-class model per trained variant at a reduced size (c_dim 128, hidden 128, 4 decoder blocks,
      ResNet width 16 with one block per layer, 64 px input, batch 32 x 1024 points, Adam 1e-3, bf16 autocast),
-     each capped at --train-minutes or --steps, selecting the best val IoU; reconstructs every test shape
-     (MISE 32^3 + 1 upsampling step) and scores it (`aonet.evaluate`);
+     each for --steps steps (default 1,400: a number of steps, not a time, so that the result does not
+     depend on what else runs; --train-minutes adds a safety limit), selecting the best val IoU;
+     reconstructs every test shape (MISE 32^3 + 1 upsampling step) and scores it (`aonet.evaluate`);
   3. retrieval and oracle write their meshes into the same layout and are scored the same way;
   4. writes --out/quality.md and quality.json: per-variant marginal tables (mean [95% bootstrap interval]) and
      the paired differences over the same test shapes (`aonet.compare.paired_difference`: mean of category
@@ -27,13 +28,13 @@ correlation of the two variants: with n = 520 that is 0.012 at rho = 0.5 (0.017 
 0.02 difference shows with its interval above 0 in about 9 of 10 runs at rho = 0.5. The interval covers
 test-shape sampling only, not the spread between training runs with other seeds.
 
-Budget (default, 2 cores; the per-variant figures are the plan the defaults were sized by, the run prints what
-it took): build ~3 min; per trained variant 30 min of training + ~6 min to reconstruct and score 520 shapes;
-retrieval ~4 min (embedding 1,300 x 8 training images, scoring); oracle ~13 min (grid labels of 1,820 shapes,
-the exact inside test of 9 candidates per test shape, scoring). Default run (3 trained variants): about 2 h 10 min;
-a fourth trained variant (xattn) adds ~36 min: about 2 h 45 min, under 3 h. `--quick` (30 / 4 / 10 shapes per
-category, none and attn34 with 4 min of training each, retrieval, oracle): about 16 min on idle cores. It checks
-the pipeline end to end; its models see a few hundred steps at most, so its numbers are not a result.
+Budget (default, 2 cores; the per-variant figures are the plan the defaults were sized by, the run prints what it
+took): build ~3 min; per trained variant ~30 min of training (1,400 steps at ~1.3 s) + ~6 min to reconstruct and
+score 520 shapes; retrieval ~4 min (embedding 1,300 x 8 training images, scoring); oracle ~13 min (grid labels of
+1,820 shapes, the exact inside test of 9 candidates per test shape, scoring). Default run (3 trained variants):
+about 2 h 10 min; a fourth trained variant (xattn) adds ~36 min: about 2 h 45 min, under 3 h. `--quick` (30 / 4 / 10
+shapes per category, none and attn34 with 200 steps (~4 min) each, retrieval, oracle): about 16 min on idle cores.
+It checks the pipeline end to end; its models see a few hundred steps at most, so its numbers are not a result.
 
 Usage:
     python benchmarks/quality_cpu.py --out /tmp/aonet_quality [--quick] [--variants retrieval,oracle,none,...]
@@ -58,7 +59,7 @@ OVERRIDES = [
 ]  # fmt: skip
 BASELINES = ("retrieval", "oracle")
 DEFAULT_VARIANTS = "retrieval,oracle,none,attn12,attn34"
-QUICK = {"train_shapes": 30, "val_shapes": 4, "test_shapes": 10, "train_minutes": 4.0,
+QUICK = {"train_shapes": 30, "val_shapes": 4, "test_shapes": 10, "steps": 200,
          "variants": "retrieval,oracle,none,attn34"}  # fmt: skip
 METRICS = (("iou", "IoU ↑", 3), ("chamfer_l1_x10", "Chamfer-L1 ×10 ↓", 3), ("normal_consistency", "NC ↑", 3),
            ("fscore", "F@1% ↑", 3))  # fmt: skip
@@ -79,13 +80,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--retrieval-encoder", default="none", help="trained variant whose encoder embeds the images"
     )
-    p.add_argument("--train-minutes", type=float, default=None, help="training time limit per variant (30)")
-    p.add_argument("--steps", type=int, default=40_000, help="training step limit per variant")
+    p.add_argument(
+        "--train-minutes", type=float, default=0.0, help="safety time limit per variant (default 0 = none)"
+    )
+    p.add_argument("--steps", type=int, default=None, help="training steps per variant (default 1400)")
     p.add_argument("--bootstrap", type=int, default=10_000, help="resamples of the paired intervals")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--workers", type=int, default=2, help="processes for building the data")
     args = p.parse_args(argv)
-    defaults = {"train_shapes": 100, "val_shapes": 10, "test_shapes": 40, "train_minutes": 30.0,
+    defaults = {"train_shapes": 100, "val_shapes": 10, "test_shapes": 40, "steps": 1400,
                 "variants": DEFAULT_VARIANTS}  # fmt: skip
     for key, value in (QUICK if args.quick else defaults).items():
         if getattr(args, key) is None:
@@ -236,11 +239,14 @@ def main(argv: list[str] | None = None) -> int:
     order = [v for v in (*BASELINES, *trained) if v in cells]
     cells = {v: cells[v] for v in order}
     paired_lines, paired = paired_table(out, cells, args.bootstrap)
+    budget = f"{args.steps} training steps" + (
+        f" or {args.train_minutes:g} min" if args.train_minutes else ""
+    )
     lines = [
         "# Synthetic 13-category quality (CPU)",
         "",
         f"{args.train_shapes} / {args.val_shapes} / {args.test_shapes} train / val / test shapes per category, "
-        f"all-class models, {args.train_minutes:g} min training each; total {time.monotonic() - t0:.0f} s "
+        f"all-class models, {budget} each; total {time.monotonic() - t0:.0f} s "
         f"({', '.join(f'{v} {s:.0f} s' for v, s in seconds.items())}).",
         "",
         "## Paired differences",
