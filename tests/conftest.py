@@ -113,6 +113,12 @@ E2E: dict[str, set[str] | None] = {
         "test_generate_and_eval_untrained_end_to_end",
         "test_generate_and_eval_briefly_trained",
     },
+    "test_scaleout": {  # a local Ray cluster
+        "test_ray_build_data_is_byte_identical_to_local",
+        "test_ray_generate_equals_local",
+        "test_ray_eval_equals_local",
+        "test_ray_eval_worker_killed_mid_task_is_retried_and_equal",
+    },
     "test_router": {  # router training runs
         "test_train_router_cli_reports_per_category_accuracy",
         "test_router_learns_synthetic_categories",
@@ -133,6 +139,22 @@ E2E: dict[str, set[str] | None] = {
         "test_ray_grid_gives_the_local_tables",
         "test_worker_killed_mid_cell_is_retried_resumes_and_gives_the_local_result",
         "test_gpus_pool_runs_cells_at_once_with_the_sequential_results",
+    },
+    "test_baselines": {  # retrieve -> eval -> compare through the CLI; the experiment grid with baselines
+        "test_retrieve_oracle_eval_compare_round_trip",
+        "test_experiment_baselines_add_labelled_rows_equal_to_standalone_retrieval",
+    },
+    "test_xattn": {  # a fresh process measuring peak memory; a training run
+        "test_peak_memory_of_forward_backward_stays_far_below_the_matrix",
+        "test_trainer_trains_saves_and_reloads_an_xattn_run",
+    },
+    "test_cluster_scripts": {  # the sbatch example run as SLURM would; gpu_check.sh in a fresh shell
+        "test_slurm_train_example_requeues_on_the_time_limit_warning_and_the_requeued_job_continues",
+        "test_gpu_check_without_cuda_says_not_run_and_exits_0",
+    },
+    "test_cuda": {  # training runs on the GPU, 2-process NCCL DDP
+        "test_fp16_training_runs_the_grad_scaler_and_resume_restores_it",
+        "test_syncbn_two_nccl_processes_follow_the_single_gpu_curve",
     },
 }
 """Test module -> names of its e2e test functions (parameters left off), or None: the whole module is e2e."""
