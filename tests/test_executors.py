@@ -115,6 +115,20 @@ def test_without_ray_the_cli_says_how_to_install_it_in_one_line(monkeypatch, tmp
     assert not (tmp_path / "exp").exists()
 
 
+@pytest.mark.parametrize(
+    "options, named",
+    [
+        (["--gpus", "gpu0"], "--gpus"),
+        (["--gpus", "0,1", "--executor", "ray"], "--gpus with --executor ray"),
+        (["--address", "auto"], "--address auto: only for --executor ray"),
+    ],
+)
+def test_experiment_cli_refuses_bad_executor_options(options, named, tmp_path, capsys):
+    result = run_cli(["experiment", "--data", tmp_path, "--out", tmp_path / "exp", *options], capsys)
+    assert_clean_failure(result, 2, named)
+    assert not (tmp_path / "exp").exists()
+
+
 def test_pool_equals_local_and_retries_a_killed_worker(tmp_path):
     items = [(str(tmp_path), x) for x in range(4)]
     with PoolExecutor(["cpu", "cpu"], retries=1) as pool:
@@ -361,24 +375,68 @@ def test_worker_killed_mid_cell_is_retried_resumes_and_gives_the_local_result(
     assert result["progress"]["done"] == 1 and result["progress"]["failed"] == 0
 
 
-def test_gpus_pool_runs_cells_at_once_with_the_sequential_results(
-    local_grid, tiny_data, tmp_path, monkeypatch, capsys
-):
-    """`--gpus cpu,cpu`: two CPU slots stand for two GPUs; both cells of a category train at the same time."""
-    monkeypatch.setenv("AONET_THREADS", "1")  # inherited by the pool's workers
-    out = tmp_path / "exp"
-    result = run_cli(_argv(tiny_data, out, "--categories", "chair", "--gpus", "cpu,cpu"), capsys)
-    assert result.code == 0, result.stderr[-3000:]
-    spans = {
-        variant: (
-            (out / "runs" / "chair" / variant / "train_config.json").stat().st_mtime,
-            (out / "cells" / f"chair__{variant}.json").stat().st_mtime,
+class _Barrier:
+    """A pool whose tasks run `barrier_then_run_cell` (the test's hook into the worker processes)."""
+
+    def __init__(self, executor, folder: Path, parties: int):
+        self.executor, self.folder, self.parties, self.name = executor, folder, parties, executor.name
+
+    def map(self, fn, items, **kw):
+        return self.executor.map(
+            barrier_then_run_cell, [(str(self.folder), self.parties, item) for item in items], **kw
         )
-        for variant in ("none", "attn12")
-    }
-    (start_a, end_a), (start_b, end_b) = spans.values()
-    assert start_a < end_b and start_b < end_a, spans  # the two intervals overlap
-    ours = _numbers(out)["cells"]
+
+
+def barrier_then_run_cell(item: tuple[str, int, dict]):
+    """In a pool worker: wait (at most 120 s) until `parties` cells have started, then run the cell; the start and
+    end times are written to <cell>.span. Cells run one after another would never pass the barrier."""
+    from aonet.experiment import run_cell_task
+
+    folder, parties, spec = item
+    name = f"{spec['category']}__{spec['variant']}"
+    Path(folder, f"{name}.started").touch()
+    deadline = time.monotonic() + 120
+    while len(list(Path(folder).glob("*.started"))) < parties and time.monotonic() < deadline:
+        time.sleep(0.05)
+    start = time.time()
+    result = run_cell_task(spec)
+    Path(folder, f"{name}.span").write_text(json.dumps([start, time.time()]))
+    return result
+
+
+def test_gpus_pool_runs_cells_at_once_with_the_sequential_results(
+    local_grid, tiny_data, tmp_path, monkeypatch
+):
+    """`--gpus cpu,cpu` (`make_executor(gpus=...)`): two CPU slots stand for two GPUs; the two cells of a category
+    train at the same time (a barrier both must reach) and score exactly as in the sequential run."""
+    from aonet.cli import build_parser
+    from aonet.cli.args import extract_options
+    from aonet.experiment import run_experiment
+
+    monkeypatch.setenv("AONET_THREADS", "1")  # inherited by the pool's workers
+    hooks = tmp_path / "hooks"
+    hooks.mkdir()
+    args = build_parser().parse_args(
+        _argv(tiny_data, tmp_path / "exp", "--categories", "chair", "--gpus", "cpu,cpu")
+    )
+    assert args.gpus == ["cpu", "cpu"]
+    with make_executor(gpus=args.gpus) as pool:
+        result = run_experiment(
+            tiny_data,
+            tmp_path / "exp",
+            categories=args.categories,
+            variants=args.variants,
+            preset=args.preset,
+            overrides=args.set,
+            max_steps=args.max_steps,
+            limit=args.limit,
+            generate_options=extract_options(args),
+            progress=False,
+            executor=_Barrier(pool, hooks, parties=2),
+        )
+    (start_a, end_a), (start_b, end_b) = (json.loads(p.read_text()) for p in sorted(hooks.glob("*.span")))
+    assert start_a < end_b and start_b < end_a  # the two cells' intervals overlap
+    ours = {c["cell"]: {k: c[k] for k in ("val_iou", "test", "test_mean")} for c in result["cells"]}
     reference = _numbers(local_grid)["cells"]
     assert ours == {name: reference[name] for name in ("chair__none", "chair__attn12")}
-    assert json.loads((out / "experiment.json").read_text())["progress"]["executor"] == "pool"
+    assert result["progress"]["executor"] == "pool" and result["progress"]["done"] == 2
