@@ -275,22 +275,28 @@ EXECUTORS = ("local", "ray")
 """`--executor` choices of build-data, generate and eval."""
 
 
-def add_executor(p: argparse.ArgumentParser) -> None:
-    """`--executor {local,ray}` and `--address ADDR`: where a command's tasks run (`aonet.executors`)."""
+def add_executor(
+    p: argparse.ArgumentParser,
+    tasks: str = "batches of shapes as Ray tasks, on a filesystem every worker sees, merged here into the files "
+    "a local run writes",
+) -> argparse._ArgumentGroup:
+    """`--executor {local,ray}` and `--address ADDR`: where a command's tasks run (`aonet.executors`).
+
+    `tasks` says in the help what runs as a Ray task; the group is returned for command-specific options."""
     g = p.add_argument_group("scaling out (Ray; pip install 'aonet[cluster]')")
     g.add_argument(
         "--executor",
         choices=EXECUTORS,
         default="local",
-        help="local: in this process (default); ray: batches of shapes as Ray tasks, on a filesystem every "
-        "worker sees, merged here into the files a local run writes",
+        help=f"local: in this process (default); ray: {tasks}",
     )
     g.add_argument(
         "--address",
         metavar="ADDR",
         help="with --executor ray: the Ray cluster to join (auto: the one `ray start` runs on this machine; "
-        "host:port; default: start a Ray instance on this machine)",
+        "host:port or ray://HOST:10001; default: start a Ray instance on this machine, shut down at the end)",
     )
+    return g
 
 
 def executor_from_args(args: argparse.Namespace) -> Any:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from aonet.cli.args import add_extract, extract_options, float_range, name_list, positive_int
+from aonet.cli.args import add_executor, add_extract, extract_options, float_range, name_list, positive_int
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -45,19 +45,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="variant whose trained encoder the retrieval baseline uses (default: none)",
     )
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument(
-        "--executor",
-        choices=["local", "ray"],
-        default="local",
-        help="who runs the cells: local = one after another in this process (default); ray = Ray tasks, one "
-        "GPU per training cell on a GPU cluster, else one CPU (needs pip install 'aonet[cluster]')",
+    g = add_executor(
+        p,
+        "the cells as Ray tasks, one GPU per training cell on a GPU cluster, else one CPU (cells, checkpoints "
+        "and tables on a filesystem every worker sees)",
     )
-    p.add_argument(
-        "--address",
-        help="with --executor ray: the cluster to join ('auto' = the one `ray start` runs here, or "
-        "ray://HOST:10001); default: a new local cluster, shut down at the end",
-    )
-    p.add_argument(
+    g.add_argument(
         "--gpus",
         type=gpu_slots,
         metavar="0,1,...",
