@@ -437,7 +437,12 @@ def test_waves_of_requests_keep_disk_and_memory_bounded(
         counts
     )  # not all results so far: 3 * sum(done)
     if len(waves) == 5 and waves[-1] == waves[-3]:
-        assert disk[-1] <= 1.25 * disk[-3], disk  # two more waves of results add nothing
+        # bytes are bounded like the file count (the newest `keep` plus one wave's results, which may all still be
+        # younger than keep_seconds on a slow machine), not by the results so far; was `<= 1.25 * disk[-3]`,
+        # which held only when the waves ran more than keep_seconds apart
+        per_result = disk[0] / (counts[0] / 3)
+        assert disk[-1] <= 1.25 * (keep + most_per_wave) * per_result, disk
+        assert disk[-1] < 0.8 * (sum(done) * per_result), disk  # all results kept would be sum(done)
     if rss[1] is not None:
         assert rss[-1] - rss[1] < 150e6, rss
     assert not work.exists()
