@@ -1,5 +1,5 @@
 import sys
 
-from aonet.cli import main
+from aonet.cli import entry
 
-sys.exit(main())
+sys.exit(entry())

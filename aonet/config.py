@@ -71,6 +71,9 @@ class DataConfig:
     """Occupancy points sampled (with replacement) per shape per step."""
     workers: int = 2
     """DataLoader worker processes."""
+    cache_mb: float = 0.0
+    """Keep the files read in memory up to this many MiB per process (`ShapeNetDataset` cache_mb; 0 = none):
+    for a set that fits (the quickstart's), every epoch after the first reads nothing from disk."""
     train_split: str = "train"
     val_split: str = "val"
 

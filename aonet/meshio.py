@@ -327,9 +327,22 @@ def write_off(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
     atomic_write_bytes(path, "".join(lines).encode())  # a crash never leaves a half-written mesh
 
 
+def write_obj(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
+    """Write a triangle mesh atomically as Wavefront OBJ: `v x y z` lines with 8 decimals (trimesh's own OBJ
+    precision) and 1-based `f a b c` lines, nothing else. One formatting call per block instead of trimesh's
+    per-array string conversion: 0.1 s instead of ~0.6 s for MISE's 132k faces, a visible part of a cold
+    one-image `aonet reconstruct` (BENCHMARKS.md "Cold start")."""
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64) + 1
+    text = [f"# aonet: {len(vertices)} vertices, {len(faces)} faces\n"]
+    text.append(("v %.8f %.8f %.8f\n" * len(vertices)) % tuple(vertices.ravel()))
+    text.append(("f %d %d %d\n" * len(faces)) % tuple(faces.ravel()))
+    atomic_write_bytes(path, "".join(text).encode())
+
+
 def export_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, file_type: str | None = None) -> Path:
     """Write a non-empty mesh atomically in one of `MESH_FORMATS` (from the suffix unless `file_type` is given);
-    OFF through `write_off`, the others through trimesh.
+    OFF and OBJ through `write_off` / `write_obj`, the others through trimesh.
 
     Returns:
         the path written.
@@ -346,8 +359,8 @@ def export_mesh(mesh: trimesh.Trimesh, path: str | os.PathLike, file_type: str |
             f"{path.name}: the mesh is empty (no point is occupied at this threshold; "
             "try a lower --threshold or check the image framing)"
         )
-    if file_type == "off":
-        write_off(mesh, path)
+    if file_type in ("off", "obj"):
+        (write_off if file_type == "off" else write_obj)(mesh, path)
         return path
     data = mesh.export(file_type=file_type)
     atomic_write_bytes(path, data.encode() if isinstance(data, str) else data)

@@ -24,13 +24,16 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("aonet.quickstart")
 
-#: the quickstart model: ONet's architecture at a small size (trains in minutes on a CPU)
 MODEL_OVERRIDES = (
     "model.c_dim=64", "model.hidden_size=64", "model.n_blocks=3", "model.encoder_width=16",
     "model.encoder_blocks=1,1,1,1", "data.img_size=64", "data.n_points=1024", "data.workers=0",
-    "train.batch_size=16", "train.lr=1e-3", "train.log_every=50", "train.val_points=20000",
-    "train.val_batch_size=8",
+    "train.batch_size=16", "train.lr=1e-3", "train.lr_schedule=cosine", "train.lr_decay=0.05",
+    "train.log_every=50", "train.val_points=20000", "train.val_batch_size=8", "data.cache_mb=512",
 )  # fmt: skip
+"""The quickstart model: ONet's architecture at a small size (trains in minutes on a CPU). lr 1e-3 decayed to 5e-5
+by a cosine over the run's max_steps (`_train_config`): test mesh IoU
+0.384 / 0.387 against 0.336 / 0.346 at a constant 1e-3 (seeds 0 / 1, 1,000 steps, BENCHMARKS.md "Demo"). The set
+(~40 MB) stays in memory (`data.cache_mb`): after the first epoch no file is read, ~20% off each step."""
 
 
 @dataclass
@@ -189,7 +192,8 @@ def _train_config(s: QuickstartSettings, variant: str, data: Path) -> Config:
     """The quickstart model's training config for `variant` (the tiny preset at `MODEL_OVERRIDES` sizes)."""
     from aonet.config import apply_overrides, get_config
 
-    cfg = apply_overrides(get_config(f"tiny+{variant}"), [*MODEL_OVERRIDES, *s.overrides])
+    schedule = f"train.lr_decay_steps={s.max_steps}"  # the cosine spans the run
+    cfg = apply_overrides(get_config(f"tiny+{variant}"), [*MODEL_OVERRIDES, schedule, *s.overrides])
     cfg.data.root = str(data)
     cfg.data.img_size = s.img_size
     cfg.train.max_steps, cfg.train.max_time = s.max_steps, s.train_seconds

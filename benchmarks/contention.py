@@ -1,6 +1,7 @@
 """Speed on a shared CPU: each aonet path alone, beside one and beside two single-thread busy loops, for today's
 behaviour (AONET_THREADS=off: torch's defaults, libgomp's default spin) and aonet's thread policy
-(`aonet.threads`: GOMP_SPINCOUNT pinned + thread count adapted at operation boundaries).
+(`aonet.threads`: GOMP_SPINCOUNT pinned + thread count adapted at operation boundaries), and for reference one
+fixed thread (AONET_THREADS=1, as `--threads 1`).
 
 The wait policy must be in the environment before torch loads, so each policy runs in its own fresh worker process
 (this script with --worker), set up once (models, fixtures) and then asked over stdin to time every row; both
@@ -15,8 +16,8 @@ after --loop-limit seconds) are started and killed by this script (in `finally`)
   build shape       one synthetic chair through `write_shape` (labels, samples, 24 renders)
 Every row: one untimed call, then the median of --reps timed calls (the policy adapts at each call's start).
 
-    .venv/bin/python benchmarks/contention.py            # ~8 min on 2 cores (reps 3)
-    .venv/bin/python benchmarks/contention.py --quick    # ~3 min (reps 1, lighter rows)
+    .venv/bin/python benchmarks/contention.py            # ~10 min on 2 cores (reps 3)
+    .venv/bin/python benchmarks/contention.py --quick    # ~4 min (reps 1, lighter rows)
 """
 
 from __future__ import annotations
@@ -32,7 +33,10 @@ import time
 from pathlib import Path
 
 ROWS = ("photo -> mesh", "decoder 100k", "train step onet", "train step tiny", "eval_mesh", "build shape")
-POLICIES = {"today": {"AONET_THREADS": "off"}, "policy": {}}
+POLICIES = {"today": {"AONET_THREADS": "off"}, "policy": {}, "1 thread": {"AONET_THREADS": "1"}}
+"""Worker environments: torch's defaults; aonet's policy; and the reference `--threads 1` (the pinned spin and one
+thread throughout), the best a thread count can do beside busy loops: what it loses there is the machine's (the
+other core's load slows one thread too, BENCHMARKS.md "Contention")."""
 CLEAN = (
     "OMP_NUM_THREADS",
     "OMP_WAIT_POLICY",
@@ -190,6 +194,7 @@ def main() -> None:
         "--loop-limit", type=float, default=300.0, help="seconds after which a busy loop ends itself"
     )
     parser.add_argument("--worker", choices=tuple(POLICIES), help=argparse.SUPPRESS)
+
     args = parser.parse_args()
     reps = args.reps or (1 if args.quick else 3)
     if args.worker:

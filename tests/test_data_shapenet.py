@@ -125,6 +125,42 @@ def test_randomness_is_seeded_per_epoch_and_index(root):
     assert {ShapeNetDataset(root, "val", img_size=32)[0]["view"]} == {0}
 
 
+def test_cached_items_equal_uncached_and_need_no_files_after_the_first_read(root, tmp_path):
+    """cache_mb: the same items as without it (two epochs, every field), nothing read again (the files are gone),
+    an item changed in place leaves the next one intact, a spent budget reads the files as before, and a pickled
+    copy (a spawned DataLoader worker) starts with an empty cache."""
+    import pickle
+
+    data = tmp_path / "data"
+    shutil.copytree(root, data)
+    kw = dict(n_points=64, with_points_iou=True, with_pointcloud=True, with_camera=True)
+    plain, cached = ShapeNetDataset(data, "train", **kw), ShapeNetDataset(data, "train", cache_mb=64, **kw)
+    tiny = ShapeNetDataset(data, "train", cache_mb=1e-4, **kw)  # too small to keep anything
+    epochs = {}
+    for epoch in (0, 1):
+        for ds in (plain, cached, tiny):
+            ds.set_epoch(epoch)
+        epochs[epoch] = [plain[i] for i in range(len(plain))]
+        for ds in (cached, tiny):
+            for i, want in enumerate(epochs[epoch]):
+                got = ds[i]
+                assert got.keys() == want.keys()
+                for k, v in want.items():
+                    assert torch.equal(got[k], v) if torch.is_tensor(v) else got[k] == v, (k, i)
+    assert pickle.loads(pickle.dumps(cached))._cache == {} and cached._cache
+    first = cached[0]
+    first["image"].zero_()
+    first["pointcloud"].zero_()
+    for path in data.rglob("*"):  # every view, points and point cloud of epoch 1 is cached: no file is needed
+        if path.suffix in (".npz", ".jpg") and path.name != "cameras.npz":
+            path.unlink()
+    for i, want in enumerate(epochs[1]):
+        got = cached[i]
+        assert torch.equal(got["image"], want["image"]) and torch.equal(got["pointcloud"], want["pointcloud"])
+    with pytest.raises((AonetError, FileNotFoundError)):
+        tiny[0]
+
+
 def test_categories_by_name_synset_and_errors(root):
     assert ShapeNetDataset(root, "train", categories=["lamp"]).categories == ["03636649"]
     assert ShapeNetDataset(root, "train", categories=["03001627"]).categories == ["03001627"]

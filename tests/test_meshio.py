@@ -132,6 +132,22 @@ def test_export_off_is_write_off_and_formats_round_trip(sphere, tmp_path):
         export_mesh(trimesh.Trimesh(), tmp_path / "e.off")
 
 
+def test_write_obj_reads_back_as_trimesh_writes_it(sphere, tmp_path):
+    """aonet's OBJ writer and trimesh's: the same vertices (to 8 decimals) and faces, in the same order, read by
+    trimesh's loader; the file holds only v/f lines after its comment."""
+    from aonet.meshio import write_obj
+
+    write_obj(sphere, tmp_path / "a.obj")
+    (tmp_path / "b.obj").write_text(sphere.export(file_type="obj"))
+    ours, theirs = (trimesh.load(tmp_path / n, process=False, force="mesh") for n in ("a.obj", "b.obj"))
+    np.testing.assert_allclose(ours.vertices, theirs.vertices, atol=1e-8)
+    np.testing.assert_allclose(ours.vertices, sphere.vertices, atol=5e-9)
+    assert np.array_equal(ours.faces, theirs.faces) and np.array_equal(ours.faces, sphere.faces)
+    lines = (tmp_path / "a.obj").read_text().splitlines()
+    assert lines[0].startswith("#") and {ln[:2] for ln in lines[1:]} == {"v ", "f "}
+    assert sum(ln.startswith("f ") for ln in lines) == len(sphere.faces)
+
+
 def test_load_mesh_reads_every_listed_extension_and_the_up_axis(tmp_path):
     """Each suffix of MESH_EXTENSIONS is read (.gltf with its buffer files beside it), as trimesh reads the file."""
     from aonet.meshio import MESH_EXTENSIONS

@@ -82,6 +82,39 @@ def test_cli_sets_the_policy_before_torch_loads():
     assert "RESULT None" in out.stdout, out.stdout + out.stderr
 
 
+def test_the_program_imports_torch_uncollected_after_the_policy_and_freezes_at_the_end():
+    """`entry` (the console script, `python -m aonet`): torch is imported before the command, with the wait policy
+    already in the environment, the collector enabled again afterwards and the heap frozen when the command returns;
+    a torch-free command (compare) does not import torch; `main` (in-process callers) freezes nothing."""
+    probe = (
+        "import gc, os, sys\n"
+        "seen = []\n"
+        "class Spy:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'torch' and not seen: seen.append((os.environ.get('GOMP_SPINCOUNT'), gc.isenabled()))\n"
+        "sys.meta_path.insert(0, Spy())\n"
+        "from aonet.cli import entry, main\n"
+        "sys.argv = ['aonet'] + sys.argv[1:]\n"
+        "rc = main(['compare', 'no-a', 'no-b']) if sys.argv[1] == 'main' else entry()\n"
+        "print('RESULT', rc, seen, 'torch' in sys.modules, gc.isenabled(), gc.get_freeze_count() > 0)\n"
+    )
+    drop = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME", "AONET_THREADS")
+    env = {k: v for k, v in os.environ.items() if k not in drop} | {"PYTHONPATH": str(REPO)}
+
+    def run(*argv: str) -> str:
+        out = subprocess.run(
+            [sys.executable, "-c", probe, *argv], env=env, capture_output=True, text=True, timeout=120
+        )
+        return out.stdout + out.stderr
+
+    out = run("info", "--preset", "tiny")
+    assert "RESULT 0 [('300000', False)] True True True" in out, out
+    out = run("compare", "no-a", "no-b")
+    assert "RESULT 2 [] False True True" in out, out
+    out = run("main")
+    assert "RESULT 2 [] False True False" in out, out
+
+
 # ---------------------------------------------------------------------------------------- free cores
 
 

@@ -74,7 +74,41 @@ def stop_on_signals() -> Iterator[None]:
             signal.signal(sig, handler)
 
 
-def main(argv: list[str] | None = None) -> int:
+TORCH_FREE = frozenset({"compare"})
+"""Commands that never load torch: `entry` does not import it for them."""
+
+
+def _import_torch_uncollected() -> None:
+    """Import torch with the cyclic garbage collector paused, then freeze everything loaded so far (see `entry`)."""
+    import gc
+
+    gc.disable()
+    try:
+        import torch  # noqa: F401
+    finally:
+        gc.freeze()
+        gc.enable()
+
+
+def entry() -> int:
+    """The `aonet` program (console script and `python -m aonet`): `main` in a process that ends after it.
+
+    Two costs of a short command belong to Python's cyclic garbage collector, not to aonet: importing torch makes
+    hundreds of thousands of objects that the collector scans again and again while they load, and once more at
+    interpreter exit (~1 s of a cold one-image reconstruct on machine B; BENCHMARKS.md "Cold start"). So torch is
+    imported with the collector paused (after the thread policy is in the environment), and everything alive when
+    the command returns is frozen (`gc.freeze`: moved out of the collector's view; reference counting still frees
+    it), so the interpreter's exit does not scan it. Only here: tests call `main` in-process, where freezing would
+    keep their cyclic garbage for the rest of the session.
+    """
+    return main(own_process=True)
+
+
+def main(argv: list[str] | None = None, *, own_process: bool = False) -> int:
+    """Parse `argv` (default: sys.argv[1:]) and run the command; returns the exit status (aonet.errors.EXIT_*).
+
+    own_process: the process ends after this call (`entry`): torch is imported with the collector paused and
+    the heap frozen at the end."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
@@ -87,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     from aonet import threads  # thread and wait policy: before anything loads torch (libgomp reads it once)
 
     threads.configure_process(args.threads)
-
+    if own_process and args.command not in TORCH_FREE:
+        _import_torch_uncollected()
     try:
         with stop_on_signals():
             return int(args.func(args) or 0)
@@ -107,7 +142,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("aonet: interrupted", file=sys.stderr)
         return EXIT_SIGINT
+    finally:
+        if own_process:
+            import gc
+
+            gc.freeze()
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry())

@@ -131,6 +131,18 @@ def _load_image(path: Path, size: int) -> torch.Tensor:
         raise AonetError(f"{path}: corrupt image ({exc})") from exc
 
 
+def _list_views(image_dir: Path) -> list[str]:
+    """The image files of a model's view folder, sorted (FileNotFoundError when there is none)."""
+    views = (
+        sorted(p.name for p in image_dir.iterdir() if p.suffix.lower() in _IMAGE_EXTENSIONS)
+        if image_dir.is_dir()
+        else []
+    )
+    if not views:
+        raise FileNotFoundError(f"{image_dir}: no images")
+    return views
+
+
 class ShapeNetDataset(Dataset):
     """ONet's ShapeNet samples: an image, subsampled occupancy points, and optionally evaluation fields.
 
@@ -152,6 +164,11 @@ class ShapeNetDataset(Dataset):
             replaced by the next good one at load time, each with a warning; `bad` lists them. If False (the
             default) a missing or corrupt file raises an error naming it.
         seed: seed of the per-item randomness.
+        cache_mb: keep what is read from the files (the view list, points.npz, point clouds, decoded and resized
+            images) in memory, up to this many MiB per process (0: none). Items are the same with or without it
+            (each call still draws its own view and subsample); a set that fits is read from disk only once, which
+            makes a small set's epochs several times cheaper (`aonet quickstart`). When the budget is spent,
+            further files are read each time, as without a cache.
 
     Items (torch tensors unless noted), all points in the normalised object frame ([-0.55, 0.55]^3 box):
         "image" (3, img_size, img_size) float32 in [0, 1]; "points" (n_points, 3) float32 (float16 data get
@@ -175,6 +192,7 @@ class ShapeNetDataset(Dataset):
         with_camera: bool = False,
         skip_bad: bool = False,
         seed: int = 0,
+        cache_mb: float = 0.0,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
@@ -189,6 +207,9 @@ class ShapeNetDataset(Dataset):
         self.skip_bad = skip_bad
         self.seed = int(seed)
         self.epoch = 0
+        self.cache_mb = float(cache_mb)
+        self._cache: dict[tuple, Any] = {}
+        self._cache_left = int(self.cache_mb * 2**20)
         #: (synset, model id, reason) of each model skipped so far (in this process: DataLoader workers keep
         #: their own copies)
         self.bad: list[tuple[str, str, str]] = []
@@ -280,6 +301,23 @@ class ShapeNetDataset(Dataset):
             raise AonetError(f"{self.root}: no usable models in split {self.split!r}")
         self.models = kept
 
+    # ------------------------------------------------------------------------------------------ cache
+    def _cached(self, key: tuple, load, nbytes=lambda value: sum(np.asarray(v).nbytes for v in value)):
+        """`load()`, kept under `key` while the cache budget lasts (a failed load is not kept)."""
+        if key in self._cache:
+            return self._cache[key]
+        value = load()
+        size = nbytes(value) + 256  # + the key and containers, roughly
+        if size <= self._cache_left:
+            self._cache[key], self._cache_left = value, self._cache_left - size
+        return value
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled (DataLoader workers under spawn) without the cache: each process fills its own."""
+        state = dict(self.__dict__)
+        state["_cache"], state["_cache_left"] = {}, int(self.cache_mb * 2**20)
+        return state
+
     # ------------------------------------------------------------------------------------------ items
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch whose random views / subsamples items use (seeded by (seed, epoch, idx))."""
@@ -322,23 +360,22 @@ class ShapeNetDataset(Dataset):
         rng = np.random.default_rng([self.seed, self.epoch, idx])
 
         image_dir = model_dir / IMAGE_DIR
-        views = (
-            sorted(p.name for p in image_dir.iterdir() if p.suffix.lower() in _IMAGE_EXTENSIONS)
-            if image_dir.is_dir()
-            else []
-        )
-        if not views:
-            raise FileNotFoundError(f"{image_dir}: no images")
+        views = self._cached(("views", idx), lambda: _list_views(image_dir), lambda v: 64 * len(v))
         view = int(rng.integers(len(views))) if self.random_view else 0
+        image = self._cached(
+            ("image", idx, view),
+            lambda: _load_image(image_dir / views[view], self.img_size),
+            lambda t: t.numel() * t.element_size(),
+        )
         item: dict[str, Any] = {
-            "image": _load_image(image_dir / views[view], self.img_size),
+            "image": image.clone() if self.cache_mb > 0 else image,  # a caller may change its item in place
             "category": cat,
             "category_index": self._category_index[cat],
             "model": model,
             "view": view,
         }
 
-        points, occ, loc, scale = _load_points(model_dir)
+        points, occ, loc, scale = self._cached(("points", idx), lambda: _load_points(model_dir))
         choice = rng.integers(len(points), size=self.n_points)
         sub = points[choice].astype(np.float32)
         if points.dtype == np.float16:
@@ -349,9 +386,9 @@ class ShapeNetDataset(Dataset):
             item["points_iou"] = torch.from_numpy(points.astype(np.float32))
             item["occupancies_iou"] = torch.from_numpy(occ.astype(np.float32))
         if self.with_pointcloud:
-            surface, normals = _load_pointcloud(model_dir)
-            item["pointcloud"] = torch.from_numpy(surface)
-            item["normals"] = torch.from_numpy(normals)
+            surface, normals = self._cached(("pointcloud", idx), lambda: _load_pointcloud(model_dir))
+            item["pointcloud"] = torch.from_numpy(surface.copy() if self.cache_mb > 0 else surface)
+            item["normals"] = torch.from_numpy(normals.copy() if self.cache_mb > 0 else normals)
         if self.with_camera:
             path = image_dir / "cameras.npz"
             index = int(Path(views[view]).stem) if Path(views[view]).stem.isdigit() else view

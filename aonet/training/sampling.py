@@ -137,8 +137,9 @@ def default_datasets(cfg: Config) -> tuple[Any, Any]:
         )
     cats = list(cfg.data.categories) or None
     common = dict(
-        categories=cats, img_size=cfg.data.img_size, n_points=cfg.data.n_points, seed=cfg.train.seed
-    )
+        categories=cats, img_size=cfg.data.img_size, n_points=cfg.data.n_points, seed=cfg.train.seed,
+        cache_mb=cfg.data.cache_mb,
+    )  # fmt: skip
     train_ds = ShapeNetDataset(root, cfg.data.train_split, random_view=True, **common)
     val_ds = ShapeNetDataset(root, cfg.data.val_split, random_view=False, with_points_iou=True, **common)
     return train_ds, val_ds
