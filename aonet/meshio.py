@@ -330,7 +330,7 @@ def write_off(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
 def write_obj(mesh: trimesh.Trimesh, path: str | os.PathLike) -> None:
     """Write a triangle mesh atomically as Wavefront OBJ: `v x y z` lines with 8 decimals (trimesh's own OBJ
     precision) and 1-based `f a b c` lines, nothing else. One formatting call per block instead of trimesh's
-    per-array string conversion: 0.1 s instead of ~0.6 s for MISE's 132k faces, a visible part of a cold
+    per-array string conversion: 0.3-0.4 s instead of 0.6-1.3 s for MISE's 132k faces, a visible part of a cold
     one-image `aonet reconstruct` (BENCHMARKS.md "Cold start")."""
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64) + 1
