@@ -210,6 +210,7 @@ RANGES: dict[str, Range] = {
     "data.img_size": Range(1, why="pixels"),
     "data.n_points": Range(1, why="points per shape per step"),
     "data.workers": Range(0, why="0 = load in the main process"),
+    "data.cache_mb": Range(0, why="MiB of files kept in memory per process; 0 = none"),
     "train.lr": Range(0, lo_open=True),
     "train.weight_decay": Range(0),
     "train.betas": Range(0, 1, hi_open=True, why="Adam's moment decay rates"),

@@ -15,8 +15,10 @@ acting at different times:
    first it is too late and says so (`policy().spin`), and only lever 2 applies.
 2. `adapt()` — at operation boundaries (each reconstruction batch, each training step): the torch thread count
    follows the cores other processes left free over the last interval, from /proc/stat (all CPUs' busy time) minus
-   this process's own CPU time, divided by the wall time. Lowered at once, raised only after two agreeing samples
-   (hysteresis), sampled at most every 0.25 s (one /proc read). Linux only; elsewhere the count is fixed.
+   this process's own CPU time, divided by the wall time (work of niced processes counts as free unless aonet
+   is niced itself: it yields the CPU to us, so backing off for it would only slow aonet). Lowered at once,
+   raised only after two agreeing samples (hysteresis), sampled at most every 0.25 s (one /proc read). Linux
+   only; elsewhere the count is fixed.
 
 Explicit settings always win and freeze the count: `--threads N` / `set_threads(n)`, OMP_NUM_THREADS, a torch thread
 count that differs from OpenMP's default when aonet first looks, or a later `torch.set_num_threads` call by the user
@@ -100,19 +102,29 @@ def configure_environment(
 # ------------------------------------------------------------------------------------------------ load sampling
 
 
-def parse_cpu_ticks(stat_text: str) -> tuple[int, int]:
+def parse_cpu_ticks(stat_text: str, count_nice: bool = True) -> tuple[int, int]:
     """(busy, total) clock ticks of all CPUs from /proc/stat text (its first "cpu " line).
 
     busy = user + nice + system + irq + softirq + steal (steal: taken by the hypervisor, so not free to us);
-    total adds idle + iowait. guest time is already inside user.
+    total adds idle + iowait. guest time is already inside user. count_nice=False leaves `nice` (time of
+    processes with a positive nice value) out of busy and counts it as idle: that work yields the CPU to a
+    process of normal priority, so for one it is free.
     """
     for line in stat_text.splitlines():
         if line.startswith("cpu "):
             v = [int(x) for x in line.split()[1:]] + [0] * 8
             user, nice, system, idle, iowait, irq, softirq, steal = v[:8]
-            busy = user + nice + system + irq + softirq + steal
-            return busy, busy + idle + iowait
+            busy = user + nice * count_nice + system + irq + softirq + steal
+            return busy, busy + idle + iowait + nice * (not count_nice)
     raise ValueError("no 'cpu ' line in /proc/stat")
+
+
+def _is_niced() -> bool:
+    """Whether this process runs at a lower priority than normal (nice > 0): then niced work competes with it."""
+    try:
+        return os.getpriority(os.PRIO_PROCESS, 0) > 0
+    except (AttributeError, OSError):
+        return False
 
 
 def free_cores(
@@ -167,7 +179,8 @@ class ThreadPolicy:
     Args:
         limit: most threads to use (default: all CPUs of the affinity mask).
         read_stat: returns /proc/stat text or None (tests pass fakes); clock: wall seconds; cpu_time: this
-            process's CPU seconds; hz: clock ticks per second of /proc/stat.
+            process's CPU seconds; hz: clock ticks per second of /proc/stat; niced: whether this process runs
+            niced (then other niced work counts as load; otherwise it is free cores, since it yields to us).
     """
 
     def __init__(
@@ -179,12 +192,13 @@ class ThreadPolicy:
         cpu_time=time.process_time,
         hz: float | None = None,
         spin: str = "not configured",
+        niced=_is_niced,
     ):
         self.ncpu = cpu_count()
         self.limit = max(1, limit or self.ncpu)
         self.spin = spin
         self.source = "auto"
-        self._read_stat, self._clock, self._cpu_time = read_stat, clock, cpu_time
+        self._read_stat, self._clock, self._cpu_time, self._niced = read_stat, clock, cpu_time, niced
         self._hz = hz or (float(os.sysconf("SC_CLK_TCK")) if hasattr(os, "sysconf") else 100.0)
         self._lock = threading.Lock()
         self._last: tuple[float, float, int] | None = None  # (wall, own cpu, busy ticks) at the last sample
@@ -273,7 +287,7 @@ class ThreadPolicy:
         if text is None:
             return
         try:
-            busy, _ = parse_cpu_ticks(text)
+            busy, _ = parse_cpu_ticks(text, count_nice=self._niced())
         except ValueError:
             return
         own = self._cpu_time()

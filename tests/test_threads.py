@@ -160,6 +160,31 @@ def scripted_policy(seq: list[tuple[float, float, int]]) -> threads.ThreadPolicy
     return p
 
 
+def test_niced_work_is_free_cores_unless_aonet_is_niced_too(monkeypatch):
+    """/proc/stat's `nice` ticks (processes with nice > 0) count as idle for a normal-priority aonet, which they
+    yield to, and as load for a niced one; a sustained niced load of 3 cores of 4 lowers only the niced policy."""
+    text = "cpu  100 300 50 1000 20 5 5 20 0 0\n"
+    assert threads.parse_cpu_ticks(text) == (480, 1500)
+    assert threads.parse_cpu_ticks(text, count_nice=False) == (180, 1500)
+    fake = FakeTorch(monkeypatch, 4)
+    for niced, want in ((False, 4), (True, 1)):
+        walls, own, ticks = iter(range(10)), iter(range(10)), iter(range(10))
+
+        def read_stat(ticks=ticks):  # each 1 s interval: 1 core ours (user), 3 cores of niced work
+            k = next(ticks)
+            return f"cpu  {100 * k} {300 * k} 0 {10**6} 0 0 0 0 0 0\n"
+
+        p = threads.ThreadPolicy(
+            read_stat=read_stat, clock=lambda w=walls: next(w), cpu_time=lambda o=own: next(o), hz=100.0,
+            niced=lambda n=niced: n,
+        )  # fmt: skip
+        p.ncpu = p.limit = 4
+        fake.n = 4
+        for _ in range(4):
+            p.adapt(environ={})
+        assert fake.n == want, niced
+
+
 def test_policy_down_at_once_up_after_two_samples(monkeypatch):
     fake = FakeTorch(monkeypatch, 4)
     seq = [
