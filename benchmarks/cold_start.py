@@ -23,22 +23,13 @@ from pathlib import Path
 
 def make_fixture(work: Path) -> tuple[Path, Path]:
     """(run folder, photo) in `work` (built once, in this process)."""
-    import torch
-
     import aonet
     from aonet.config import get_config
-    from aonet.geometry import probability_to_logit
 
     sys.path.insert(0, str(Path(__file__).parent))
-    from reconstruct_speed import synthetic_photo
+    from reconstruct_speed import surface_model, synthetic_photo
 
-    torch.manual_seed(0)
-    model = aonet.build_model("onet").eval()
-    with torch.no_grad():  # ~30% of the box inside: a real surface for MISE
-        grid = (torch.rand(1, 20000, 3) - 0.5) * 1.1
-        logits = model.decode(grid, model.encode(torch.rand(1, 3, 224, 224)))[0]
-        model.decoder.fc_out.bias -= torch.quantile(logits, 0.7) - probability_to_logit(0.2)
-    aonet.save_model(model, work / "run", config=get_config("onet"))
+    aonet.save_model(surface_model("onet"), work / "run", config=get_config("onet"))
     return work / "run", synthetic_photo(work / "chair.png")
 
 

@@ -68,16 +68,12 @@ def _setup(quick: bool):
     from aonet.reconstruct import Reconstructor
 
     work = Path(tempfile.mkdtemp(prefix="aonet-contention-"))
-    torch.manual_seed(0)
-    model = aonet.build_model("onet").eval()
-    with torch.no_grad():  # ~30% of the box inside: a real surface for MISE
-        grid = (torch.rand(1, 20000, 3) - 0.5) * 1.1
-        logits = model.decode(grid, model.encode(torch.rand(1, 3, 224, 224)))[0]
-        model.decoder.fc_out.bias -= torch.quantile(logits, 0.7) - probability_to_logit(0.2)
+    sys.path.insert(0, str(Path(__file__).parent))
+    from reconstruct_speed import surface_model, synthetic_photo
+
+    model = surface_model("onet")  # ~30% of the box inside: a real surface for MISE
     aonet.save_model(model, work / "run", config=get_config("onet"))
     rec = Reconstructor.from_run(work / "run")
-    sys.path.insert(0, str(Path(__file__).parent))
-    from reconstruct_speed import synthetic_photo
 
     photo = synthetic_photo(work / "chair.png")
 

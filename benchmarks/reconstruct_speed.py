@@ -38,6 +38,24 @@ def synthetic_photo(path: Path) -> Path:
         return path
 
 
+def surface_model(preset: str = "onet"):
+    """A random-weight model of `preset` (seed 0, eval mode) whose decoder output bias is shifted so that ~30% of
+    the box is inside: MISE then refines a real surface through the volume (benchmarks/contention.py and
+    cold_start.py use it too)."""
+    import torch
+
+    import aonet
+    from aonet.geometry import probability_to_logit
+
+    torch.manual_seed(0)
+    model = aonet.build_model(preset).eval()
+    with torch.no_grad():
+        grid = (torch.rand(1, 20000, 3) - 0.5) * 1.1
+        logits = model.decode(grid, model.encode(torch.rand(1, 3, 224, 224)))[0]
+        model.decoder.fc_out.bias -= torch.quantile(logits, 0.7) - probability_to_logit(0.2)
+    return model
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", help="trained run folder (default: random full-size model)")
@@ -55,20 +73,13 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     import aonet
     from aonet.config import get_config
-    from aonet.geometry import probability_to_logit
     from aonet.reconstruct import Reconstructor
 
     work = Path(tempfile.mkdtemp(prefix="aonet-bench-"))
     run = args.run
     if run is None:
-        torch.manual_seed(0)
-        model = aonet.build_model(args.preset).eval()
-        with torch.no_grad():  # shift the output so ~30% of the box is inside: a surface through the volume
-            grid = (torch.rand(1, 20000, 3) - 0.5) * 1.1
-            logits = model.decode(grid, model.encode(torch.rand(1, 3, 224, 224)))[0]
-            model.decoder.fc_out.bias -= torch.quantile(logits, 0.7) - probability_to_logit(0.2)
         run = work / "run"
-        aonet.save_model(model, run, config=get_config(args.preset))
+        aonet.save_model(surface_model(args.preset), run, config=get_config(args.preset))
     image = synthetic_photo(work / "chair.png")
     t_imports = time.perf_counter() - T_START
 
