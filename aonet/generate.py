@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from aonet import threads
 from aonet.errors import AonetError
 from aonet.extract import ExtractOptions
 from aonet.fileio import atomic_write_json
@@ -115,6 +116,7 @@ def _generate_meshes(
         if target.exists() and not overwrite:
             skipped += 1
             continue
+        threads.adapt()  # per mesh: threads for the cores other processes leave free now (aonet.threads)
         t0 = time.perf_counter()
         item = dataset[idx]
         t1 = time.perf_counter()
@@ -169,8 +171,6 @@ class _GenerateJob:
 def _generate_batch(task: tuple[_GenerateJob, int, list[int]]) -> dict[str, Any]:
     """Executor task: the meshes of a batch of dataset indices into OUT (as `generate`), timing rows appended to
     the task's own OUT/.parts/<index>/generation.csv. Returns {"rows": timing rows, "skipped": count}."""
-    from aonet import threads
-
     job, index, batch = task
     threads.set_threads(job.threads)
     cfg, model, dataset, device = _load(job.run_dir, job.data_root, job.split, job.categories, job.device)
@@ -292,7 +292,8 @@ def generate(
             one CPU thread each (and one GPU each on CUDA), their timing rows merged into generation.csv in the
             order of a local run. Meshes and input images are the same bytes as a local run's with the same
             thread count; generation.json is equal but for the timings ("mean_seconds",
-            "mean_seconds_per_mesh"), and "threads" is the tasks' count.
+            "mean_seconds_per_mesh"), and "threads" is the tasks' count. A local run's "threads" is the count
+            at its start: it follows the free cores from mesh to mesh (`aonet.threads`).
 
     Returns:
         summary dict (also written to out/generation.json): counts, mean seconds per mesh and per stage,
@@ -308,10 +309,10 @@ def generate(
         task_device, gpus = _task_device(device, executor)
         cfg = read_config(run_dir)
         load_model(run_dir, device="cpu")  # a bad run fails here, once, not in every task
-        dataset, device, threads = _dataset(cfg, data_root, split, categories), torch.device(task_device), 1
+        dataset, device, n_threads = _dataset(cfg, data_root, split, categories), torch.device(task_device), 1
     else:
+        n_threads = threads.adapt()  # the count at the start (and a first load reading: it adapts per mesh)
         cfg, model, dataset, device = _load(run_dir, data_root, split, categories, device)
-        threads = torch.get_num_threads()
     threshold = cfg.train.threshold if options.threshold is None else options.threshold
     indices = dataset.first_per_category(limit)
     if not indices:
@@ -325,7 +326,7 @@ def generate(
     _start_timing_file(timing_file, overwrite)
     if sharded:
         paths = [str(Path(p).absolute()) for p in (run_dir, data_root, out)]  # the same in tasks of any cwd
-        job = _GenerateJob(paths[0], paths[1], split, categories, paths[2], options, task_device, threads,
+        job = _GenerateJob(paths[0], paths[1], split, categories, paths[2], options, task_device, n_threads,
                            overwrite, save_inputs)  # fmt: skip
         rows, skipped = _generate_sharded(executor, job, dataset, indices, gpus, progress)
     else:
@@ -341,7 +342,7 @@ def generate(
         "data": str(data_root),
         "split": split,
         "device": str(device),
-        "threads": threads,
+        "threads": n_threads,
         "options": {**asdict(options), "threshold": threshold},
         "generated": len(rows),
         "skipped_existing": skipped,

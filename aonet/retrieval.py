@@ -31,6 +31,7 @@ import numpy as np
 import torch
 import trimesh
 
+from aonet import threads
 from aonet.errors import AonetError
 from aonet.fileio import atomic_write_bytes, atomic_write_json
 
@@ -200,6 +201,7 @@ def embed_shapes(
         owner += [i] * len(picked)
     chunks = []
     for start in range(0, len(files), batch_size):
+        threads.adapt()  # per batch (aonet.threads)
         images = torch.stack([_load_image(f, embedder.img_size) for f in files[start : start + batch_size]])
         chunks.append(embedder.embed(images).float())
     embeddings = torch.nn.functional.normalize(torch.cat(chunks), dim=1).numpy()

@@ -15,10 +15,10 @@ acting at different times:
    first it is too late and says so (`policy().spin`), and only lever 2 applies.
 2. `adapt()` — at operation boundaries (each reconstruction batch, each training step): the torch thread count
    follows the cores other processes left free over the last interval, from /proc/stat (all CPUs' busy time) minus
-   this process's own CPU time, divided by the wall time (work of niced processes counts as free unless aonet
-   is niced itself: it yields the CPU to us, so backing off for it would only slow aonet). Lowered at once,
-   raised only after two agreeing samples (hysteresis), sampled at most every 0.25 s (one /proc read). Linux
-   only; elsewhere the count is fixed.
+   this process's own CPU time, divided by the wall time (work of niced processes counts as free when it yields
+   the CPU to us: aonet not niced itself and the kernel's session autogroups off; see `niced_work_competes`).
+   Lowered at once, raised only after two agreeing samples (hysteresis), sampled at most every 0.25 s (one /proc
+   read). Linux only; elsewhere the count is fixed.
 
 Explicit settings always win and freeze the count: `--threads N` / `set_threads(n)`, OMP_NUM_THREADS, a torch thread
 count that differs from OpenMP's default when aonet first looks, or a later `torch.set_num_threads` call by the user
@@ -38,6 +38,7 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 log = logging.getLogger("aonet")
 
@@ -119,11 +120,27 @@ def parse_cpu_ticks(stat_text: str, count_nice: bool = True) -> tuple[int, int]:
     raise ValueError("no 'cpu ' line in /proc/stat")
 
 
-def _is_niced() -> bool:
-    """Whether this process runs at a lower priority than normal (nice > 0): then niced work competes with it."""
+AUTOGROUP = Path("/proc/sys/kernel/sched_autogroup_enabled")
+
+
+def niced_work_competes(autogroup: Path = AUTOGROUP) -> bool:
+    """Whether other processes' niced time (/proc/stat's `nice`) is load for this process rather than free cores.
+
+    Nice orders processes only within one scheduling group. It is load when this process is niced itself, and
+    when the kernel groups processes by session (sched_autogroup_enabled = 1, the default of several
+    distributions): a `nice -n 19` job started from another terminal or by `setsid` is then its own group and gets
+    a group's full share beside aonet. Measured (machine B, autogroup on): `aonet generate` beside a niced training
+    run of another session took ~4x its idle time per mesh. Not seen: cgroup CPU weights (containers, systemd
+    slices), which group processes the same way; niced work there counts as free when autogroup is off.
+    """
     try:
-        return os.getpriority(os.PRIO_PROCESS, 0) > 0
+        if os.getpriority(os.PRIO_PROCESS, 0) > 0:
+            return True
     except (AttributeError, OSError):
+        pass
+    try:
+        return autogroup.read_text().strip() != "0"
+    except OSError:  # no autogroup support: nice works across the machine
         return False
 
 
@@ -179,8 +196,8 @@ class ThreadPolicy:
     Args:
         limit: most threads to use (default: all CPUs of the affinity mask).
         read_stat: returns /proc/stat text or None (tests pass fakes); clock: wall seconds; cpu_time: this
-            process's CPU seconds; hz: clock ticks per second of /proc/stat; niced: whether this process runs
-            niced (then other niced work counts as load; otherwise it is free cores, since it yields to us).
+            process's CPU seconds; hz: clock ticks per second of /proc/stat; nice_competes: whether other
+            processes' niced work is load (`niced_work_competes`); otherwise it counts as free cores.
     """
 
     def __init__(
@@ -192,13 +209,14 @@ class ThreadPolicy:
         cpu_time=time.process_time,
         hz: float | None = None,
         spin: str = "not configured",
-        niced=_is_niced,
+        nice_competes=niced_work_competes,
     ):
         self.ncpu = cpu_count()
         self.limit = max(1, limit or self.ncpu)
         self.spin = spin
         self.source = "auto"
-        self._read_stat, self._clock, self._cpu_time, self._niced = read_stat, clock, cpu_time, niced
+        self._read_stat, self._clock, self._cpu_time = read_stat, clock, cpu_time
+        self._nice_competes = nice_competes
         self._hz = hz or (float(os.sysconf("SC_CLK_TCK")) if hasattr(os, "sysconf") else 100.0)
         self._lock = threading.Lock()
         self._last: tuple[float, float, int] | None = None  # (wall, own cpu, busy ticks) at the last sample
@@ -255,8 +273,9 @@ class ThreadPolicy:
 
     # ---- the adaptive part
 
-    def adapt(self, environ: dict[str, str] | os._Environ | None = None) -> int:
-        """Call at an operation boundary; returns the thread count for the next operation (and sets it)."""
+    def adapt(self, environ: dict[str, str] | os._Environ | None = None, *, log_choice: bool = True) -> int:
+        """Call at an operation boundary; returns the thread count for the next operation (and sets it).
+        log_choice=False: the choice is not logged yet (a process start that may end in an error line)."""
         import torch
 
         environ = os.environ if environ is None else environ
@@ -276,7 +295,8 @@ class ThreadPolicy:
                 self._sample()
                 if self._set != current:
                     self._apply(torch)
-            self._log_once()
+            if log_choice:
+                self._log_once()
             return current if self.source == "off" else self._set
 
     def _sample(self) -> None:
@@ -287,7 +307,7 @@ class ThreadPolicy:
         if text is None:
             return
         try:
-            busy, _ = parse_cpu_ticks(text, count_nice=self._niced())
+            busy, _ = parse_cpu_ticks(text, count_nice=self._nice_competes())
         except ValueError:
             return
         own = self._cpu_time()

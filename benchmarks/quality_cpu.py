@@ -3,8 +3,7 @@
 Variants: `retrieval` (the test image's nearest training image by the `none` model's encoder, its training mesh
 as the prediction; `aonet.retrieval.retrieve`), `oracle` (the training shape of best IoU against each test
 shape's GT, an upper bound for any retrieval; `aonet.retrieval.oracle_nn`), and trained all-class models `none`,
-`attn12`, `attn34` (a decoder-attention variant such as `xattn` joins with `--variants ...,xattn` once
-`aonet.config.VARIANTS` has it: the paired table then adds xattn - none by itself).
+`attn12`, `attn34` (encoder attention) and `xattn` (decoder attention, `aonet.models.xattn`).
 
 What it does (every stage resumes if --out is reused: finished cells are kept in --out/cells/):
   1. builds the procedural set of all 13 Choy categories (`aonet.data.build_synthetic`): per category
@@ -29,10 +28,11 @@ correlation of the two variants: with n = 520 that is 0.012 at rho = 0.5 (0.017 
 test-shape sampling only, not the spread between training runs with other seeds.
 
 Budget (default, 2 cores; the per-variant figures are the plan the defaults were sized by, the run prints what it
-took): build ~3 min; per trained variant ~30 min of training (1,400 steps at ~1.3 s) + ~6 min to reconstruct and
-score 520 shapes; retrieval ~4 min (embedding 1,300 x 8 training images, scoring); oracle ~13 min (grid labels of
-1,820 shapes, the exact inside test of 9 candidates per test shape, scoring). Default run (3 trained variants):
-about 2 h 10 min; a fourth trained variant (xattn) adds ~36 min: about 2 h 45 min, under 3 h. `--quick` (30 / 4 / 10
+took): build ~3 min; per encoder variant (none, attn12, attn34) ~30 min of training (1,400 steps at ~1.3 s) + ~6
+min to reconstruct and score 520 shapes; xattn ~47 min of training (~2 s a step) + ~6 min; retrieval ~4 min
+(embedding 1,300 x 8 training images, scoring); oracle ~13 min (grid labels of 1,820 shapes, the exact inside test
+of 9 candidates per test shape, scoring). Default run (all six): about 3 h, at the budget (not timed end to end:
+its cells ran in separate sessions; BENCHMARKS.md "Quality"). `--quick` (30 / 4 / 10
 shapes per category, none and attn34 with 200 steps (~4 min) each, retrieval, oracle): about 16 min on idle cores.
 It checks the pipeline end to end; its models see a few hundred steps at most, so its numbers are not a result.
 
@@ -58,7 +58,7 @@ OVERRIDES = [
     "train.checkpoint_every=500", "train.log_every=50", "train.val_points=30000", "train.val_batch_size=16",
 ]  # fmt: skip
 BASELINES = ("retrieval", "oracle")
-DEFAULT_VARIANTS = "retrieval,oracle,none,attn12,attn34"
+DEFAULT_VARIANTS = "retrieval,oracle,none,attn12,attn34,xattn"
 QUICK = {"train_shapes": 30, "val_shapes": 4, "test_shapes": 10, "steps": 200,
          "variants": "retrieval,oracle,none,attn34"}  # fmt: skip
 METRICS = (("iou", "IoU ↑", 3), ("chamfer_l1_x10", "Chamfer-L1 ×10 ↓", 3), ("normal_consistency", "NC ↑", 3),

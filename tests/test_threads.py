@@ -84,8 +84,9 @@ def test_cli_sets_the_policy_before_torch_loads():
 
 def test_the_program_imports_torch_uncollected_after_the_policy_and_freezes_at_the_end():
     """`entry` (the console script, `python -m aonet`): torch is imported before the command, with the wait policy
-    already in the environment, the collector enabled again afterwards and the heap frozen when the command returns;
-    a torch-free command (compare) does not import torch; `main` (in-process callers) freezes nothing."""
+    already in the environment, the collector enabled again afterwards, a first load reading taken (so that the
+    command's first adapt() can decide) and the heap frozen when the command returns; a torch-free command
+    (compare) does not import torch; `main` (in-process callers) freezes nothing."""
     probe = (
         "import gc, os, sys\n"
         "seen = []\n"
@@ -96,7 +97,9 @@ def test_the_program_imports_torch_uncollected_after_the_policy_and_freezes_at_t
         "from aonet.cli import entry, main\n"
         "sys.argv = ['aonet'] + sys.argv[1:]\n"
         "rc = main(['compare', 'no-a', 'no-b']) if sys.argv[1] == 'main' else entry()\n"
-        "print('RESULT', rc, seen, 'torch' in sys.modules, gc.isenabled(), gc.get_freeze_count() > 0)\n"
+        "from aonet import threads\n"
+        "read = threads._POLICY is not None and threads._POLICY._last is not None\n"
+        "print('RESULT', rc, seen, 'torch' in sys.modules, gc.isenabled(), gc.get_freeze_count() > 0, read)\n"
     )
     drop = ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "KMP_BLOCKTIME", "AONET_THREADS")
     env = {k: v for k, v in os.environ.items() if k not in drop} | {"PYTHONPATH": str(REPO)}
@@ -108,11 +111,11 @@ def test_the_program_imports_torch_uncollected_after_the_policy_and_freezes_at_t
         return out.stdout + out.stderr
 
     out = run("info", "--preset", "tiny")
-    assert "RESULT 0 [('300000', False)] True True True" in out, out
+    assert "RESULT 0 [('300000', False)] True True True True" in out, out
     out = run("compare", "no-a", "no-b")
-    assert "RESULT 2 [] False True True" in out, out
+    assert "RESULT 2 [] False True True False" in out, out
     out = run("main")
-    assert "RESULT 2 [] False True False" in out, out
+    assert "RESULT 2 [] False True False False" in out, out
 
 
 # ---------------------------------------------------------------------------------------- free cores
@@ -160,14 +163,15 @@ def scripted_policy(seq: list[tuple[float, float, int]]) -> threads.ThreadPolicy
     return p
 
 
-def test_niced_work_is_free_cores_unless_aonet_is_niced_too(monkeypatch):
-    """/proc/stat's `nice` ticks (processes with nice > 0) count as idle for a normal-priority aonet, which they
-    yield to, and as load for a niced one; a sustained niced load of 3 cores of 4 lowers only the niced policy."""
+def test_niced_work_is_free_cores_only_where_it_yields(monkeypatch, tmp_path):
+    """/proc/stat's `nice` ticks (processes with nice > 0) count as idle where they yield to aonet and as load where
+    they compete (aonet niced too, or session autogroups on); a sustained niced load of 3 cores of 4 lowers only
+    the policy for which it competes."""
     text = "cpu  100 300 50 1000 20 5 5 20 0 0\n"
     assert threads.parse_cpu_ticks(text) == (480, 1500)
     assert threads.parse_cpu_ticks(text, count_nice=False) == (180, 1500)
     fake = FakeTorch(monkeypatch, 4)
-    for niced, want in ((False, 4), (True, 1)):
+    for competes, want in ((False, 4), (True, 1)):
         walls, own, ticks = iter(range(10)), iter(range(10)), iter(range(10))
 
         def read_stat(ticks=ticks):  # each 1 s interval: 1 core ours (user), 3 cores of niced work
@@ -176,13 +180,22 @@ def test_niced_work_is_free_cores_unless_aonet_is_niced_too(monkeypatch):
 
         p = threads.ThreadPolicy(
             read_stat=read_stat, clock=lambda w=walls: next(w), cpu_time=lambda o=own: next(o), hz=100.0,
-            niced=lambda n=niced: n,
+            nice_competes=lambda c=competes: c,
         )  # fmt: skip
         p.ncpu = p.limit = 4
         fake.n = 4
         for _ in range(4):
             p.adapt(environ={})
-        assert fake.n == want, niced
+        assert fake.n == want, competes
+
+    flag = tmp_path / "sched_autogroup_enabled"
+    monkeypatch.setattr(os, "getpriority", lambda *a: 0)
+    for text, competes in (("1\n", True), ("0\n", False)):
+        flag.write_text(text)
+        assert threads.niced_work_competes(flag) is competes
+    assert threads.niced_work_competes(tmp_path / "missing") is False  # no autogroups: nice orders all
+    monkeypatch.setattr(os, "getpriority", lambda *a: 10)
+    assert threads.niced_work_competes(tmp_path / "missing") is True  # aonet niced itself
 
 
 def test_policy_down_at_once_up_after_two_samples(monkeypatch):
@@ -282,6 +295,39 @@ def test_dataloader_workers_get_one_thread():
         _Items(), batch_size=None, num_workers=1, worker_init_fn=threads.worker_init
     )
     assert [tuple(x) for x in loader] == [(1, "dataloader worker")] * 2
+
+
+def test_per_item_loops_adapt_at_each_item(tiny_data, tmp_path, monkeypatch):
+    """generate adapts at its start and per mesh it makes (not per mesh it keeps), validation and retrieval's
+    embedding per batch: a long loop follows the load (aonet.threads); one that never adapts keeps its count."""
+    import aonet
+    from aonet.extract import ExtractOptions
+    from aonet.generate import generate
+    from aonet.retrieval import ImageEmbedder, embed_shapes
+    from aonet.training.validation import validate
+
+    calls = []
+    monkeypatch.setattr(threads, "adapt", lambda: calls.append(1) or torch.get_num_threads())
+    torch.manual_seed(0)
+    model = aonet.build_model("tiny")
+    aonet.save_model(model, tmp_path / "run", config=aonet.get_config("tiny"))
+    options = ExtractOptions(resolution0=16, upsampling_steps=0, bf16=False)
+    made = generate(tmp_path / "run", tiny_data, "test", tmp_path / "gen", device="cpu", progress=False,
+                    options=options)  # fmt: skip
+    assert made["generated"] == 2 and len(calls) == 1 + 2  # at the start, then per mesh (2 test shapes)
+    kept = generate(tmp_path / "run", tiny_data, "test", tmp_path / "gen", device="cpu", progress=False,
+                    options=options)  # fmt: skip
+    assert kept["skipped_existing"] == 2 and len(calls) == 3 + 1
+
+    batch = {"image": torch.rand(2, 3, 64, 64), "points": torch.rand(2, 64, 3) - 0.5,
+             "occupancies": torch.rand(2, 64).round(), "points_iou": torch.rand(2, 64, 3) - 0.5,
+             "occupancies_iou": torch.rand(2, 64).round()}  # fmt: skip
+    assert validate(model, [batch] * 3)["n"] == 6 and len(calls) == 4 + 3
+
+    embedder = ImageEmbedder(embed=lambda x: x.flatten(1)[:, :8], img_size=16, name="pixels")
+    shapes = [("03001627", m) for m in (tiny_data / "03001627" / "train.lst").read_text().split()]
+    embeddings, _ = embed_shapes(embedder, tiny_data, shapes, batch_size=3)
+    assert len(embeddings) == 4 * len(shapes) and len(calls) == 7 + -(-len(embeddings) // 3)
 
 
 # ---------------------------------------------------------------------------------------- cold-start model path

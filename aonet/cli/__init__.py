@@ -123,6 +123,7 @@ def main(argv: list[str] | None = None, *, own_process: bool = False) -> int:
     threads.configure_process(args.threads)
     if own_process and args.command not in TORCH_FREE:
         _import_torch_uncollected()
+        threads.policy().adapt(log_choice=False)  # first look and load reading: the first adapt() can decide
     try:
         with stop_on_signals():
             return int(args.func(args) or 0)

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from aonet import threads
 from aonet.training.loss import autocast
 
 
@@ -53,6 +54,7 @@ def validate(
     loss_sum = iou_sum = 0.0
     n = iou_n = 0
     for batch in loader:
+        threads.adapt()  # per batch, as the training steps (aonet.threads)
         images = batch["image"].to(device)
         with autocast(device, amp):
             c = model.encode(images)
