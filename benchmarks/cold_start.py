@@ -3,7 +3,8 @@
 Fresh processes only (nothing warm): the full-size `onet` model with random weights and the output bias shifted so
 that MISE refines a real surface (as benchmarks/reconstruct_speed.py), a 137 px synthetic chair render, the default
 extraction. Beside it the floor `python -c "import torch"`. Each --code folder (a checkout of aonet, put first on
-PYTHONPATH) and the floor run --reps times, alternated, so that two commits compare on the same machine state.
+PYTHONPATH) and the floor run --reps times, alternated, so that two commits compare on the same machine state;
+the run folder is written by the first --code (give the older checkout first: newer code reads older configs).
 
     .venv/bin/python benchmarks/cold_start.py                          # this checkout, 5 runs
     .venv/bin/python benchmarks/cold_start.py --code OLD_CHECKOUT --code .   # before / after
@@ -33,9 +34,9 @@ def make_fixture(work: Path) -> tuple[Path, Path]:
     return work / "run", synthetic_photo(work / "chair.png")
 
 
-def timed(cmd: list[str], env: dict[str, str]) -> float:
+def timed(cmd: list[str], env: dict[str, str], cwd: str | None = None) -> float:
     t0 = time.perf_counter()
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True, timeout=300)
     seconds = time.perf_counter() - t0
     if done.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stderr[-2000:]}")
@@ -49,9 +50,10 @@ def main() -> None:
     args = p.parse_args()
     codes = [str(Path(c).resolve()) for c in (args.code or [Path(__file__).parent.parent])]
     work = Path(tempfile.mkdtemp(prefix="aonet-cold-"))
+    sys.path.insert(0, codes[0])  # the fixture by the first (oldest) checkout: later code reads its config
     run, photo = make_fixture(work)
     base = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    jobs = {"python -c 'import torch'": ([sys.executable, "-c", "import torch"], base)}
+    jobs = {"python -c 'import torch'": ([sys.executable, "-c", "import torch"], base, None)}
     for i, code in enumerate(codes):
         cmd = [
             sys.executable,
@@ -64,11 +66,12 @@ def main() -> None:
             "-o",
             str(work / f"o{i}"),
         ]
-        jobs[f"aonet reconstruct ({code})"] = (cmd, {**base, "PYTHONPATH": code})
+        # run in the checkout: `python -m` puts the working folder first on sys.path, ahead of PYTHONPATH
+        jobs[f"aonet reconstruct ({code})"] = (cmd, {**base, "PYTHONPATH": code}, code)
     times: dict[str, list[float]] = {name: [] for name in jobs}
     for _ in range(args.reps):
-        for name, (cmd, env) in jobs.items():
-            times[name].append(timed(cmd, env))
+        for name, (cmd, env, cwd) in jobs.items():
+            times[name].append(timed(cmd, env, cwd))
     print("| | runs (s) | median |\n|---|---|---:|")
     for name, ts in times.items():
         print(f"| {name} | {', '.join(f'{t:.2f}' for t in ts)} | {statistics.median(ts):.2f} |")

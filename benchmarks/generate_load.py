@@ -48,7 +48,9 @@ def generate_once(
     cmd = [sys.executable, "-m", "aonet", "generate", "--run", str(run), "--data", str(data), "--out", str(out),
            "--limit", str(meshes), "--overwrite", "--no-inputs", "--no-progress"]  # fmt: skip
     t0 = time.perf_counter()
-    done = subprocess.run(cmd, env={**env, "PYTHONPATH": code}, capture_output=True, text=True, timeout=600)
+    done = subprocess.run(  # in the checkout: `python -m` puts the working folder first on sys.path
+        cmd, env={**env, "PYTHONPATH": code}, cwd=code, capture_output=True, text=True, timeout=600
+    )
     wall = time.perf_counter() - t0
     if done.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stderr[-2000:]}")
