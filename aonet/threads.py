@@ -13,7 +13,8 @@ acting at different times:
    GOMP_SPINCOUNT=300000 unless the user set OMP_WAIT_POLICY, GOMP_SPINCOUNT or KMP_BLOCKTIME (Intel OpenMP)
    themselves. The CLI calls it first thing and `import aonet` calls it when torch is not yet imported; if torch came
    first it is too late and says so (`policy().spin`), and only lever 2 applies.
-2. `adapt()` — at operation boundaries (each reconstruction batch, each training step): the torch thread count
+2. `adapt()` — at operation boundaries (each reconstruction batch, generated mesh, training step, validation batch;
+   the CLI takes a first reading at its start so that the first of them can already decide): the torch thread count
    follows the cores other processes left free over the last interval, from /proc/stat (all CPUs' busy time) minus
    this process's own CPU time, divided by the wall time (work of niced processes counts as free when it yields
    the CPU to us: aonet not niced itself and the kernel's session autogroups off; see `niced_work_competes`).
