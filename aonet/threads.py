@@ -32,6 +32,7 @@ concurrent requests.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import sys
@@ -135,12 +136,18 @@ def niced_work_competes(autogroup: Path = AUTOGROUP) -> bool:
     slices), which group processes the same way; niced work there counts as free when autogroup is off.
     """
     try:
-        if os.getpriority(os.PRIO_PROCESS, 0) > 0:
+        if os.getpriority(os.PRIO_PROCESS, 0) > 0:  # per call: a process can be reniced while it runs
             return True
     except (AttributeError, OSError):
         pass
+    return _autogroups_on(autogroup)
+
+
+@functools.cache
+def _autogroups_on(flag: Path) -> bool:
+    """The kernel's session-autogroup switch, read once per process (a boot-time setting)."""
     try:
-        return autogroup.read_text().strip() != "0"
+        return flag.read_text().strip() != "0"
     except OSError:  # no autogroup support: nice works across the machine
         return False
 

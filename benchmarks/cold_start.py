@@ -34,9 +34,10 @@ def make_fixture(work: Path) -> tuple[Path, Path]:
     return work / "run", synthetic_photo(work / "chair.png")
 
 
-def timed(cmd: list[str], env: dict[str, str], cwd: str | None = None) -> float:
+def timed(cmd: list[str], env: dict[str, str], cwd: str | None = None, timeout: float = 300) -> float:
+    """Wall seconds of `cmd` run to completion (exits with its stderr if it fails)."""
     t0 = time.perf_counter()
-    done = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True, timeout=timeout)
     seconds = time.perf_counter() - t0
     if done.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stderr[-2000:]}")

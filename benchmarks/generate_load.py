@@ -17,13 +17,13 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
+from cold_start import timed  # noqa: E402
 from contention import CLEAN, busy_loops, stop  # noqa: E402
 
 
@@ -47,13 +47,8 @@ def generate_once(
     """(process wall seconds, mean seconds per mesh) of one fresh `aonet generate`."""
     cmd = [sys.executable, "-m", "aonet", "generate", "--run", str(run), "--data", str(data), "--out", str(out),
            "--limit", str(meshes), "--overwrite", "--no-inputs", "--no-progress"]  # fmt: skip
-    t0 = time.perf_counter()
-    done = subprocess.run(  # in the checkout: `python -m` puts the working folder first on sys.path
-        cmd, env={**env, "PYTHONPATH": code}, cwd=code, capture_output=True, text=True, timeout=600
-    )
-    wall = time.perf_counter() - t0
-    if done.returncode != 0:
-        sys.exit(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stderr[-2000:]}")
+    # in the checkout: `python -m` puts the working folder first on sys.path
+    wall = timed(cmd, {**env, "PYTHONPATH": code}, cwd=code, timeout=600)
     summary = json.loads((out / "generation.json").read_text())
     if summary["generated"] != meshes:
         sys.exit(f"{out}: generated {summary['generated']} meshes, expected {meshes}")

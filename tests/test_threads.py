@@ -188,9 +188,9 @@ def test_niced_work_is_free_cores_only_where_it_yields(monkeypatch, tmp_path):
             p.adapt(environ={})
         assert fake.n == want, competes
 
-    flag = tmp_path / "sched_autogroup_enabled"
     monkeypatch.setattr(os, "getpriority", lambda *a: 0)
     for text, competes in (("1\n", True), ("0\n", False)):
+        flag = tmp_path / f"sched_autogroup_enabled_{text.strip()}"  # one file each: the switch is read once
         flag.write_text(text)
         assert threads.niced_work_competes(flag) is competes
     assert threads.niced_work_competes(tmp_path / "missing") is False  # no autogroups: nice orders all
