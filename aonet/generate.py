@@ -4,12 +4,14 @@
 `generate.py`, so `aonet eval` scores either), the input image the network saw as ``out/input/<synset>/<model>.png``,
 per-mesh timings in ``out/generation.csv`` (a row appended as each mesh is written) and a summary in
 ``out/generation.json``. Meshes are in the normalised object frame of the data. Existing meshes are kept unless
-`overwrite`, so an interrupted run resumes.
+`overwrite`, so an interrupted run resumes; a folder whose generation.json records other extraction options is
+refused then (its meshes would mix with new ones made otherwise).
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import os
 import shutil
 import time
@@ -75,6 +77,37 @@ def _load(
     device = select_device(device)
     model = load_model(run_dir, device=device)
     return cfg, model, _dataset(cfg, data_root, split, categories), device
+
+
+def options_mismatch(out_dir: str | os.PathLike, options: ExtractOptions, threshold: float) -> str | None:
+    """Why the meshes in `out_dir` may not be what `options` (at iso-level `threshold`) would make, by the
+    options its generation.json records; None when they are the same or nothing is recorded (no earlier run)."""
+    path = Path(out_dir) / "generation.json"
+    if not path.is_file():
+        return None
+    try:
+        recorded = json.loads(path.read_text())["options"]
+        recorded.items()
+    except (OSError, ValueError, UnicodeDecodeError, KeyError, TypeError, AttributeError):
+        return f"{path} does not say which extraction options made them (unreadable or no 'options')"
+    wanted = json.loads(json.dumps({**asdict(options), "threshold": threshold}))  # as JSON gives it back
+    if recorded == wanted:
+        return None
+    diff = [f"{k} {recorded.get(k, '(none)')} -> {v}" for k, v in wanted.items() if recorded.get(k) != v]
+    diff += [f"{k} {recorded[k]} -> (none)" for k in recorded if k not in wanted]
+    return f"{path} records other extraction options than asked ({', '.join(diff)})"
+
+
+def _check_kept_meshes(out: Path, options: ExtractOptions, threshold: float, overwrite: bool) -> None:
+    """Refuse to keep meshes that other extraction options made (a resumed run would mix the two silently)."""
+    if overwrite or not any((out / "meshes").glob("*/*.off")):
+        return
+    why = options_mismatch(out, options, threshold)
+    if why:
+        raise AonetError(
+            f"{out}: has meshes that a run would keep, but {why}; make them again with overwrite=True "
+            "(`aonet generate --overwrite`) or write to another folder"
+        )
 
 
 def _start_timing_file(path: Path, overwrite: bool) -> None:
@@ -284,7 +317,9 @@ def generate(
         options: extraction settings (default: ONet's, in fp32, so that scores do not depend on the hardware).
         device: torch device (default: cuda > mps > cpu).
         limit: only the first `limit` shapes of each category (for quick looks).
-        overwrite: regenerate meshes that already exist.
+        overwrite: regenerate meshes that already exist. Without it, meshes already in out_dir are kept (an
+            interrupted run resumes), and a folder whose generation.json records other extraction options (or
+            none) is refused with AonetError: kept and new meshes would come from different settings.
         save_inputs: also write the input image of each shape.
         progress: show a progress bar.
         executor: where the meshes are made (`aonet.executors`): None or a "local" one: here, one by one;
@@ -296,8 +331,9 @@ def generate(
             at its start: it follows the free cores from mesh to mesh (`aonet.threads`).
 
     Returns:
-        summary dict (also written to out/generation.json): counts, mean seconds per mesh and per stage,
-        options, run, device.
+        summary dict (also written to out/generation.json, "complete": true; at the start the same file gets
+        run, options, device and "complete": false, so that an interrupted run's options are on record):
+        counts, mean seconds per mesh and per stage, options, run, device.
     """
     from tqdm import tqdm
 
@@ -318,7 +354,11 @@ def generate(
     if not indices:
         raise AonetError(f"{data_root}: split {split!r} has no shapes")
     out = Path(out_dir)
+    _check_kept_meshes(out, options, threshold, overwrite)
     out.mkdir(parents=True, exist_ok=True)
+    record = {"run": str(run_dir), "data": str(data_root), "split": split, "device": str(device),
+              "threads": n_threads, "options": {**asdict(options), "threshold": threshold}}  # fmt: skip
+    atomic_write_json(out / "generation.json", {**record, "complete": False})  # what an interrupted run made
 
     timing_file = (
         out / "generation.csv"
@@ -338,12 +378,8 @@ def generate(
         return float(np.mean([r[key] for r in rows])) if rows else None
 
     summary = {
-        "run": str(run_dir),
-        "data": str(data_root),
-        "split": split,
-        "device": str(device),
-        "threads": n_threads,
-        "options": {**asdict(options), "threshold": threshold},
+        **record,
+        "complete": True,
         "generated": len(rows),
         "skipped_existing": skipped,
         "empty": sum(r["faces"] == 0 for r in rows),

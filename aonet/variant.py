@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -139,19 +139,13 @@ def _train(cfg: Config, run_dir: Path, progress: bool, tag: str) -> tuple[dict[s
 
 def _options_changed(gen_dir: Path, extract: ExtractOptions, run_threshold: float, tag: str) -> bool:
     """Whether GEN/generation.json records other extraction options than `extract` (meshes to make again)."""
-    path = gen_dir / "generation.json"
-    if not path.is_file():
-        return False
-    try:
-        recorded = json.loads(path.read_text()).get("options")
-    except (ValueError, UnicodeDecodeError, AttributeError):
-        return True  # unreadable: its meshes cannot be vouched for
+    from aonet.generate import options_mismatch
+
     threshold = run_threshold if extract.threshold is None else extract.threshold
-    wanted = json.loads(json.dumps({**asdict(extract), "threshold": threshold}))
-    if recorded == wanted:
-        return False
-    log.info(f"{tag}{gen_dir} holds meshes made with other extraction options: making them again")
-    return True
+    why = options_mismatch(gen_dir, extract, threshold)
+    if why:
+        log.info(f"{tag}{gen_dir}: {why}: making its meshes again")
+    return why is not None
 
 
 def _settings_changed(eval_dir: Path, data_root: str, split: str, n_samples: int, tag: str) -> bool:

@@ -339,6 +339,49 @@ def test_a_resumed_generate_keeps_the_timing_rows_of_the_interrupted_one(
     assert len(meshes) >= 2 and sorted(r["model"] for r in rows) == meshes
 
 
+def test_a_resumed_generate_with_other_options_is_refused_not_mixed(
+    trained, data, tmp_path, capsys, monkeypatch
+):
+    """An interrupted `aonet generate` resumed with another MISE lattice would keep meshes of the first setting
+    beside new ones: refused, naming the folder and the option (also before the run finished and wrote its
+    summary); --overwrite makes every mesh again with the new options; the same options resume."""
+    from aonet.extract import ExtractOptions
+
+    gen = tmp_path / "gen"
+    real, calls = ExtractOptions.extract, []
+
+    def interrupted(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(ExtractOptions, "extract", interrupted)
+    argv = ["generate", "--run", trained, "--data", data, "--split", "train", "--out", gen, "--upsampling-steps",
+            "0", "--no-progress", "--resolution0"]  # fmt: skip
+    stopped = run_cli([*argv, "8"], capsys)  # Ctrl-C during the second mesh
+    assert stopped.code != 0 and "interrupted" in stopped.stderr
+    monkeypatch.setattr(ExtractOptions, "extract", real)
+    assert len(list((gen / "meshes").glob("*/*.off"))) == 1
+    assert json.loads((gen / "generation.json").read_text())["complete"] is False
+    before = tree_hash(gen / "meshes")
+
+    other = [*argv, "16"]
+    result = run_cli(other, capsys)
+    assert_clean_failure(result, 2, str(gen), "resolution0 8 -> 16", "--overwrite")
+    assert tree_hash(gen / "meshes") == before  # nothing touched
+
+    assert run_cli([*other, "--overwrite"], capsys).code == 0
+    summary = json.loads((gen / "generation.json").read_text())
+    assert summary["complete"] is True and summary["options"]["resolution0"] == 16
+    assert summary["generated"] == len(list((gen / "meshes").glob("*/*.off"))) >= 2
+    assert tree_hash(gen / "meshes") != before
+    assert run_cli(other, capsys).code == 0  # the same options: kept, not refused
+
+    (gen / "generation.json").write_text("{}")  # a record without options vouches for nothing
+    assert_clean_failure(run_cli(other, capsys), 2, "generation.json", "extraction options")
+
+
 # ------------------------------------------------------------------------------------------------ 7: build-data
 
 
