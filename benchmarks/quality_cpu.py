@@ -25,14 +25,19 @@ Why 40 test shapes per category (520 in all): per-shape IoU has a spread of abou
 mean difference over n shapes has a half-width of about 1.96 * 0.14 * sqrt(2 (1 - rho) / n), rho the per-shape
 correlation of the two variants: with n = 520 that is 0.012 at rho = 0.5 (0.017 with the former 260), so a true
 0.02 difference shows with its interval above 0 in about 9 of 10 runs at rho = 0.5. The interval covers
-test-shape sampling only, not the spread between training runs with other seeds.
+test-shape sampling only, not the spread between training runs, and that spread is as large as the variant
+differences: two trainings of `none` in this setting (same seed and steps; training is not bit-reproducible)
+scored 0.418 and 0.452 mean IoU, +0.034 [+0.027, +0.042] paired (BENCHMARKS.md "Quality"). One run per variant
+therefore cannot tell attention variants apart; that needs several runs per variant and an interval over runs
+(not built).
 
 Budget (default, 2 cores; the per-variant figures are the plan the defaults were sized by, the run prints what it
 took): build ~3 min; per encoder variant (none, attn12, attn34) ~30 min of training (1,400 steps at ~1.3 s) + ~6
 min to reconstruct and score 520 shapes; xattn ~47 min of training (~2 s a step) + ~6 min; retrieval ~4 min
 (embedding 1,300 x 8 training images, scoring); oracle ~13 min (grid labels of 1,820 shapes, the exact inside test
-of 9 candidates per test shape, scoring). Default run (all six): about 3 h, at the budget (not timed end to end:
-its cells ran in separate sessions; BENCHMARKS.md "Quality"). `--quick` (30 / 4 / 10
+of 9 candidates per test shape, scoring). Measured on idle cores (a second run, BENCHMARKS.md "Quality"): data
+190 s, `none` 2,428 s (40 min: training at ~1.3-1.45 s a step, validation, 520 meshes and scores), xattn ~2.2-2.4
+s a step; the default run (all six) is over the 3 h budget. `--quick` (30 / 4 / 10
 shapes per category, none and attn34 with 200 steps (~4 min) each, retrieval, oracle): about 16 min on idle cores.
 It checks the pipeline end to end; its models see a few hundred steps at most, so its numbers are not a result.
 
