@@ -79,6 +79,11 @@ def _load(
     return cfg, model, _dataset(cfg, data_root, split, categories), device
 
 
+def _options_record(options: ExtractOptions, threshold: float) -> dict[str, Any]:
+    """The "options" entry of generation.json: the extraction options with the iso-level used."""
+    return {**asdict(options), "threshold": threshold}
+
+
 def options_mismatch(out_dir: str | os.PathLike, options: ExtractOptions, threshold: float) -> str | None:
     """Why the meshes in `out_dir` may not be what `options` (at iso-level `threshold`) would make, by the
     options its generation.json records; None when they are the same or nothing is recorded (no earlier run)."""
@@ -86,11 +91,13 @@ def options_mismatch(out_dir: str | os.PathLike, options: ExtractOptions, thresh
     if not path.is_file():
         return None
     try:
-        recorded = json.loads(path.read_text())["options"]
-        recorded.items()
-    except (OSError, ValueError, UnicodeDecodeError, KeyError, TypeError, AttributeError):
+        recorded = json.loads(path.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        recorded = None
+    recorded = recorded.get("options") if isinstance(recorded, dict) else None
+    if not isinstance(recorded, dict):
         return f"{path} does not say which extraction options made them (unreadable or no 'options')"
-    wanted = json.loads(json.dumps({**asdict(options), "threshold": threshold}))  # as JSON gives it back
+    wanted = json.loads(json.dumps(_options_record(options, threshold)))  # as JSON gives it back
     if recorded == wanted:
         return None
     diff = [f"{k} {recorded.get(k, '(none)')} -> {v}" for k, v in wanted.items() if recorded.get(k) != v]
@@ -357,7 +364,7 @@ def generate(
     _check_kept_meshes(out, options, threshold, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     record = {"run": str(run_dir), "data": str(data_root), "split": split, "device": str(device),
-              "threads": n_threads, "options": {**asdict(options), "threshold": threshold}}  # fmt: skip
+              "threads": n_threads, "options": _options_record(options, threshold)}  # fmt: skip
     atomic_write_json(out / "generation.json", {**record, "complete": False})  # what an interrupted run made
 
     timing_file = (

@@ -309,6 +309,22 @@ def test_category_with_a_single_run_is_refused(trained, data, tmp_path, capsys):
 # ------------------------------------------------------------------------------------------------ 7: generate
 
 
+def _interrupt_the_second_mesh(monkeypatch):
+    """Make mesh extraction raise KeyboardInterrupt (Ctrl-C, or a kill) at the second mesh; returns the undo."""
+    from aonet.extract import ExtractOptions
+
+    real, calls = ExtractOptions.extract, []
+
+    def interrupted(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(ExtractOptions, "extract", interrupted)
+    return lambda: monkeypatch.setattr(ExtractOptions, "extract", real)
+
+
 def test_a_resumed_generate_keeps_the_timing_rows_of_the_interrupted_one(
     trained, data, tmp_path, monkeypatch
 ):
@@ -318,19 +334,10 @@ def test_a_resumed_generate_keeps_the_timing_rows_of_the_interrupted_one(
     from aonet.generate import generate
 
     options = ExtractOptions(resolution0=8, upsampling_steps=0, bf16=False)
-    real = ExtractOptions.extract
-    calls = []
-
-    def interrupted(self, *args, **kwargs):
-        calls.append(1)
-        if len(calls) == 2:
-            raise KeyboardInterrupt  # Ctrl-C (or a kill) during the second mesh
-        return real(self, *args, **kwargs)
-
-    monkeypatch.setattr(ExtractOptions, "extract", interrupted)
+    restore = _interrupt_the_second_mesh(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         generate(trained, data, "train", tmp_path / "gen", options=options, progress=False)
-    monkeypatch.setattr(ExtractOptions, "extract", real)
+    restore()
     summary = generate(trained, data, "train", tmp_path / "gen", options=options, progress=False)
     assert summary["skipped_existing"] == 1
     meshes = sorted(p.stem for p in (tmp_path / "gen" / "meshes").rglob("*.off"))
@@ -345,23 +352,13 @@ def test_a_resumed_generate_with_other_options_is_refused_not_mixed(
     """An interrupted `aonet generate` resumed with another MISE lattice would keep meshes of the first setting
     beside new ones: refused, naming the folder and the option (also before the run finished and wrote its
     summary); --overwrite makes every mesh again with the new options; the same options resume."""
-    from aonet.extract import ExtractOptions
-
     gen = tmp_path / "gen"
-    real, calls = ExtractOptions.extract, []
-
-    def interrupted(self, *args, **kwargs):
-        calls.append(1)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(self, *args, **kwargs)
-
-    monkeypatch.setattr(ExtractOptions, "extract", interrupted)
+    restore = _interrupt_the_second_mesh(monkeypatch)
     argv = ["generate", "--run", trained, "--data", data, "--split", "train", "--out", gen, "--upsampling-steps",
             "0", "--no-progress", "--resolution0"]  # fmt: skip
     stopped = run_cli([*argv, "8"], capsys)  # Ctrl-C during the second mesh
     assert stopped.code != 0 and "interrupted" in stopped.stderr
-    monkeypatch.setattr(ExtractOptions, "extract", real)
+    restore()
     assert len(list((gen / "meshes").glob("*/*.off"))) == 1
     assert json.loads((gen / "generation.json").read_text())["complete"] is False
     before = tree_hash(gen / "meshes")
