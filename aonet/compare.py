@@ -10,6 +10,9 @@ d_i (exchangeable under "no difference"). Both are conditional on the two traine
 test-set sampling error, not the spread between training runs with other seeds. Pairs with a NaN on either
 side (IoU of a shape empty in both prediction and GT, undefined) are dropped. `compare_evaluations` applies it
 to two `aonet eval` folders (`aonet compare EVAL_A EVAL_B`).
+
+`difference_over_runs` adds the spread between training runs, for variants trained several times (seeds) and
+scored on the same shapes: its interval covers test-shape sampling and training-run variance together.
 """
 
 from __future__ import annotations
@@ -28,12 +31,16 @@ from aonet.errors import AonetError
 __all__ = [
     "COMPARED_METRICS",
     "PairedDifference",
+    "RunsDifference",
     "compare_evaluations",
     "compare_rows",
+    "difference_over_runs",
     "evaluation_rows",
     "format_comparison",
     "paired_difference",
     "paired_rows",
+    "pooled_run_sd",
+    "run_means",
 ]
 
 COMPARED_METRICS = (("iou", "IoU ↑"), ("chamfer_l1_x10", "Chamfer-L1 ×10 ↓"), ("normal_consistency", "NC ↑"),
@@ -139,6 +146,132 @@ def paired_difference(
         n_strata=len(groups), sd=float(d.std(ddof=1)) if len(d) > 1 else float("nan"),
         correlation=float(np.corrcoef(av, bv)[0, 1]) if both_vary else float("nan"),
         confidence=confidence, n_resamples=n_resamples,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class RunsDifference:
+    """Mean difference a - b of two variants trained several times each (`difference_over_runs`).
+
+    Attributes:
+        mean: mean over a's runs minus mean over b's runs of a run's score (its mean of category means).
+        ci: (low, high) t interval at `confidence` with `df` degrees of freedom.
+        p_value: two-sided t-test p-value of `mean` != 0.
+        se_shapes: standard error from test-shape sampling (the paired, stratified spread of the run-averaged
+            per-shape differences). se_runs: standard error from training-run spread, run_sd * sqrt(1/K_a + 1/K_b)
+            (0 for a side given as fixed, and where run_sd is NaN: not estimated, one run each).
+        run_sd: the between-run standard deviation of a variant's score used. df: Welch-Satterthwaite degrees of
+            freedom of the combined standard error.
+        runs_a, runs_b: runs of each side. n: shapes compared (pairs with a NaN dropped). confidence: coverage.
+    """
+
+    mean: float
+    ci: tuple[float, float]
+    p_value: float
+    se_shapes: float
+    se_runs: float
+    run_sd: float
+    df: float
+    runs_a: int
+    runs_b: int
+    n: int
+    confidence: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "ci": list(self.ci)}
+
+
+def run_means(values: np.ndarray, strata: Sequence[Any]) -> np.ndarray:
+    """(K,) score of each run: the mean of category means of its finite per-shape values.
+
+    Args:
+        values: (K, n) per-shape scores of K runs on the same n shapes. strata: (n,) category of each shape.
+    """
+    return np.array(
+        [_stratified_mean(np.asarray(v, dtype=np.float64), strata) for v in np.atleast_2d(values)]
+    )
+
+
+def pooled_run_sd(groups: Sequence[Sequence[float]]) -> tuple[float, int]:
+    """Between-run standard deviation of a score pooled over variants, assuming one spread for all of them.
+
+    Args:
+        groups: per variant, the scores of its runs (`run_means`); variants with one run add nothing.
+
+    Returns:
+        (sd, degrees of freedom sum(K_v - 1)); (NaN, 0) when no variant has two runs.
+    """
+    squares, df = 0.0, 0
+    for g in groups:
+        g = np.asarray(g, dtype=np.float64)
+        if len(g) > 1:
+            squares += float(((g - g.mean()) ** 2).sum())
+            df += len(g) - 1
+    return (float(np.sqrt(squares / df)), df) if df else (float("nan"), 0)
+
+
+def difference_over_runs(
+    a: np.ndarray,
+    b: np.ndarray,
+    strata: Sequence[Any],
+    *,
+    run_sd: float,
+    run_df: int,
+    fixed: tuple[bool, bool] = (False, False),
+    confidence: float = 0.95,
+) -> RunsDifference:
+    """Mean difference a - b over runs and shapes, with an interval for both sources of error.
+
+    The score of a run is its mean of category means; the statistic is mean_r score(a_r) - mean_r score(b_r)
+    (computed as the mean of category means of d_i = mean_r a_ri - mean_r b_ri, the same where no score is NaN; a
+    shape with a NaN in any run is dropped). Its variance is the test-shape part, the variance of that stratified
+    mean of d_i (shapes are shared, so shape difficulty cancels), plus the run part run_sd^2 (1/K_a + 1/K_b).
+    run_sd comes from `pooled_run_sd` over all variants of an experiment (two or three runs per variant estimate
+    one variant's spread poorly; pooling assumes the variants spread alike), and pairs of runs are treated as
+    independent even where they share a seed (conservative if same-seed runs correlate). The interval is
+    mean +- t(df) se with
+    Welch-Satterthwaite df from run_df and the shapes' n - strata.
+
+    Args:
+        a, b: (K_a, n), (K_b, n) per-shape scores of each run (the same shapes in the same order; `paired_rows`).
+        strata: (n,) category of each shape.
+        run_sd, run_df: between-run standard deviation of a run's score and its degrees of freedom (NaN, 0:
+            not estimated; the interval then covers test shapes only).
+        fixed: (a, b) sides that do not vary between runs (a baseline computed once): no run term for them.
+        confidence: interval coverage in (0, 1).
+
+    Raises:
+        AonetError: shapes that differ in number, no finite pair, confidence outside (0, 1).
+    """
+    from scipy import stats
+
+    a, b = np.atleast_2d(np.asarray(a, dtype=np.float64)), np.atleast_2d(np.asarray(b, dtype=np.float64))
+    if a.shape[1] != b.shape[1] or len(strata) != a.shape[1]:
+        raise AonetError(f"difference_over_runs: {a.shape[1]} and {b.shape[1]} shapes, {len(strata)} strata")
+    if not 0 < confidence < 1:
+        raise AonetError(f"difference_over_runs: need 0 < confidence < 1, got {confidence}")
+    groups = _strata_of(a.mean(axis=0), b.mean(axis=0), strata)
+    if not groups:
+        raise AonetError("difference_over_runs: no pair of finite scores to compare")
+    mean = float(np.mean([g.mean() for g in groups]))  # = mean_r score(a_r) - mean_r score(b_r) without NaN
+    # var of a mean of S stratum means: sum of var_s / n_s over strata, / S^2 (strata of one shape add 0)
+    se_shapes = float(np.sqrt(sum(g.var(ddof=1) / len(g) for g in groups if len(g) > 1)) / len(groups))
+    shape_df = sum(len(g) - 1 for g in groups)
+    runs = sum(1.0 / len(x) for x, f in ((a, fixed[0]), (b, fixed[1])) if not f)
+    se_runs = float(run_sd * np.sqrt(runs)) if run_df > 0 and runs > 0 else 0.0
+    se = float(np.hypot(se_shapes, se_runs))
+    terms = [(se_runs**4 / run_df) if se_runs > 0 else 0.0, (se_shapes**4 / shape_df) if shape_df else 0.0]
+    df = se**4 / sum(terms) if sum(terms) > 0 else float("inf")
+    t = (
+        float(stats.t.ppf(0.5 + confidence / 2, df))
+        if np.isfinite(df)
+        else float(stats.norm.ppf(0.5 + confidence / 2))
+    )
+    p = float(2 * stats.t.sf(abs(mean) / se, df)) if se > 0 else float(mean == 0)
+    return RunsDifference(
+        mean=mean, ci=(mean - t * se, mean + t * se), p_value=p, se_shapes=se_shapes, se_runs=se_runs,
+        run_sd=run_sd, df=float(df), runs_a=len(a), runs_b=len(b), n=sum(len(g) for g in groups),
+        confidence=confidence,
     )  # fmt: skip
 
 

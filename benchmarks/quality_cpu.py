@@ -1,45 +1,49 @@
-"""Quality on the synthetic 13-category set on 2 CPU cores, with paired differences between variants.
+"""Quality on the synthetic 13-category set on 2 CPU cores: differences between variants over test shapes and
+training runs.
 
 Variants: `retrieval` (the test image's nearest training image by the `none` model's encoder, its training mesh
 as the prediction; `aonet.retrieval.retrieve`), `oracle` (the training shape of best IoU against each test
 shape's GT, an upper bound for any retrieval; `aonet.retrieval.oracle_nn`), and trained all-class models `none`,
 `attn12`, `attn34` (encoder attention) and `xattn` (decoder attention, `aonet.models.xattn`).
 
-What it does (every stage resumes if --out is reused: finished cells are kept in --out/cells/):
+What it does (every stage resumes if --out is reused: finished cells are kept in --out/run<r>/cells/):
   1. builds the procedural set of all 13 Choy categories (`aonet.data.build_synthetic`): per category
-     --train-shapes / --val-shapes / --test-shapes (default 100 / 10 / 40), 8 views at 64 px, 30k occupancy
+     --train-shapes / --val-shapes / --test-shapes (default 100 / 10 / 20), 8 views at 64 px, 30k occupancy
      and 30k surface points;
-  2. trains ONE all-class model per trained variant at a reduced size (c_dim 128, hidden 128, 4 decoder blocks,
-     ResNet width 16 with one block per layer, 64 px input, batch 32 x 1024 points, Adam 1e-3, bf16 autocast),
-     each for --steps steps (default 1,400: a number of steps, not a time, so that the result does not
-     depend on what else runs; --train-minutes adds a safety limit), selecting the best val IoU;
-     reconstructs every test shape (MISE 32^3 + 1 upsampling step) and scores it (`aonet.evaluate`);
-  3. retrieval and oracle write their meshes into the same layout and are scored the same way;
-  4. writes --out/quality.md and quality.json: per-variant marginal tables (mean [95% bootstrap interval]) and
-     the paired differences over the same test shapes (`aonet.compare.paired_difference`: mean of category
-     means of per-shape differences, stratified bootstrap interval, sign-flip p-value), each trained variant
-     against `none`, `none` against `retrieval`, `oracle` against `none`.
+  2. trains --runs all-class models (seeds 0, 1, ...; default 2) per trained variant at a reduced size (c_dim 128,
+     hidden 128, 4 decoder blocks, ResNet width 16 with one block per layer, 64 px input, batch 32 x 1024
+     points, Adam, lr 1e-3 decayed by a cosine to 5e-5 over the run, float32), each for --steps steps (default
+     1,000: a number of steps, not a time, so that the result does not depend on what else runs;
+     --train-minutes adds a safety limit), validated once at the end; reconstructs every test shape (MISE 32^3
+     + 1 upsampling step) and scores it (`aonet.evaluate`). Run r lives in --out/run<r>/ (the layout of
+     `aonet experiment`); runs go one after the other, so a stopped benchmark leaves whole runs;
+  3. retrieval (with run 0's encoder) and oracle write their meshes into run0/ and are scored the same way;
+  4. writes --out/quality.md and quality.json: per-variant tables (mean over runs, each run's value) and the
+     differences a - b (each trained variant against `none`, `none` against `retrieval`, `oracle` against
+     `none`) with 95% intervals over test shapes and training runs together (`aonet.compare.difference_over_runs`:
+     the shapes are shared, so shape difficulty cancels; the run spread is pooled over the trained variants).
 
-Why 40 test shapes per category (520 in all): per-shape IoU has a spread of about 0.14 (the 95% interval of a
-20-shape category mean is +-0.04-0.06), almost all of it shared between variants (shape difficulty). A paired
-mean difference over n shapes has a half-width of about 1.96 * 0.14 * sqrt(2 (1 - rho) / n), rho the per-shape
-correlation of the two variants: with n = 520 that is 0.012 at rho = 0.5 (0.017 with the former 260), so a true
-0.02 difference shows with its interval above 0 in about 9 of 10 runs at rho = 0.5. The interval covers
-test-shape sampling only, not the spread between training runs, and that spread is as large as the variant
-differences: two trainings of `none` in this setting (same seed and steps; training is not bit-reproducible)
-scored 0.418 and 0.452 mean IoU, +0.034 [+0.027, +0.042] paired (BENCHMARKS.md "Quality"). One run per variant
-therefore cannot tell attention variants apart; that needs several runs per variant and an interval over runs
-(not built).
+Why several runs: with one run per variant an interval over test shapes says nothing about training-run
+variance, and that is as large as the variant differences. Two trainings of `none` at the former setting
+(constant lr 1e-3, 1,400 steps, bf16, same seed; training is not bit-reproducible) scored 0.418 and 0.452 mean
+IoU, +0.034 [+0.027, +0.042] over shapes alone; at this setting (cosine decay, 1,000 steps, fp32) seeds 0 and 1
+scored 0.428 and 0.448 (BENCHMARKS.md "Quality"). The decay did not remove that spread (sd of a run's mean IoU
+~0.015), so --runs K measures it and the interval widens by it. Why 20 test shapes per category (260): the shape
+part of the standard error of a paired difference is 0.0057 at 260 shapes (0.0041 at 520), small beside the run
+part, 0.015 sqrt(2 / K); the time goes to runs instead.
 
-Budget (default, 2 cores; the per-variant figures are the plan the defaults were sized by, the run prints what it
-took): build ~3 min; per encoder variant (none, attn12, attn34) ~30 min of training (1,400 steps at ~1.3 s) + ~6
-min to reconstruct and score 520 shapes; xattn ~47 min of training (~2 s a step) + ~6 min; retrieval ~4 min
-(embedding 1,300 x 8 training images, scoring); oracle ~13 min (grid labels of 1,820 shapes, the exact inside test
-of 9 candidates per test shape, scoring). Measured on idle cores (a second run, BENCHMARKS.md "Quality"): data
-190 s, `none` 2,428 s (40 min: training at ~1.3-1.45 s a step, validation, 520 meshes and scores), xattn ~2.2-2.4
-s a step; the default run (all six) is over the 3 h budget. `--quick` (30 / 4 / 10
-shapes per category, none and attn34 with 200 steps (~4 min) each, retrieval, oracle): about 16 min on idle cores.
-It checks the pipeline end to end; its models see a few hundred steps at most, so its numbers are not a result.
+What it can separate: with the default 2 runs per variant (run spread pooled over the four trained variants: 4
+degrees of freedom) the 95% interval's half-width is about 0.04 mean IoU, so only a true difference of about
+0.05 or more shows with its interval above 0. For a half-width under 0.02 it needs about 10 runs per variant
+(--runs 10: ~13 h on these cores), and for 80% power at a true 0.02 about 13 runs with 40 test shapes per
+category: far beyond the 3 h budget on 2 cores.
+
+Budget (default, 2 cores; the run prints what each cell took; estimated from measured parts, BENCHMARKS.md
+"Quality", not measured as a whole): data ~3 min; per run: none / attn12 / attn34 ~17-18 min each (1,000 steps
+at ~0.76 s, a validation, 260 meshes and scores ~3 min), xattn ~23 min (~1.12 s a step); retrieval ~3 min,
+oracle ~7 min: about 2.7 h for the six variants. `--quick` (30 / 4 / 10 shapes per category, none and attn34, 2
+runs of 100 steps each, retrieval, oracle) checks the pipeline end to end; its models see 100 steps, so its
+numbers are not a result.
 
 Usage:
     python benchmarks/quality_cpu.py --out /tmp/aonet_quality [--quick] [--variants retrieval,oracle,none,...]
@@ -59,15 +63,28 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 OVERRIDES = [
     "model.c_dim=128", "model.hidden_size=128", "model.n_blocks=4", "model.encoder_width=16",
     "model.encoder_blocks=1,1,1,1", "data.img_size=64", "data.n_points=1024", "data.workers=1",
-    "train.batch_size=32", "train.lr=1e-3", "train.amp=bf16", "train.validate_every=500",
-    "train.checkpoint_every=500", "train.log_every=50", "train.val_points=30000", "train.val_batch_size=16",
+    "train.batch_size=32", "train.lr=1e-3", "train.lr_schedule=cosine", "train.lr_decay=0.05",
+    "train.checkpoint_every=250", "train.log_every=50", "train.val_points=30000", "train.val_batch_size=16",
 ]  # fmt: skip
+"""Every run's config (besides the preset): the reduced model and the cosine decay of lr 1e-3 to 5e-5 over the
+run; `run_overrides` adds what depends on the options (steps, seed, amp)."""
 BASELINES = ("retrieval", "oracle")
 DEFAULT_VARIANTS = "retrieval,oracle,none,attn12,attn34,xattn"
-QUICK = {"train_shapes": 30, "val_shapes": 4, "test_shapes": 10, "steps": 200,
+QUICK = {"train_shapes": 30, "val_shapes": 4, "test_shapes": 10, "steps": 100, "runs": 2,
          "variants": "retrieval,oracle,none,attn34"}  # fmt: skip
+DEFAULTS = {"train_shapes": 100, "val_shapes": 10, "test_shapes": 20, "steps": 1000, "runs": 2,
+            "variants": DEFAULT_VARIANTS}  # fmt: skip
 METRICS = (("iou", "IoU ↑", 3), ("chamfer_l1_x10", "Chamfer-L1 ×10 ↓", 3), ("normal_consistency", "NC ↑", 3),
            ("fscore", "F@1% ↑", 3))  # fmt: skip
+
+
+def run_overrides(args: argparse.Namespace, run: int) -> list[str]:
+    """OVERRIDES plus the steps-dependent schedule (decay over the run, one validation at its end), the run's
+    seed and the autocast mode."""
+    return [
+        *OVERRIDES, f"train.lr_decay_steps={args.steps}", f"train.validate_every={args.steps}",
+        f"train.seed={run}", f"train.amp={args.amp}", f"train.max_time={args.train_minutes * 60:.0f}",
+    ]  # fmt: skip
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -80,7 +97,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--train-shapes", type=int, default=None, help="training shapes per category (default 100)"
     )
     p.add_argument("--val-shapes", type=int, default=None, help="validation shapes per category (default 10)")
-    p.add_argument("--test-shapes", type=int, default=None, help="test shapes per category (default 40)")
+    p.add_argument("--test-shapes", type=int, default=None, help="test shapes per category (default 20)")
     p.add_argument("--variants", default=None, help=f"comma list (default {DEFAULT_VARIANTS})")
     p.add_argument(
         "--retrieval-encoder", default="none", help="trained variant whose encoder embeds the images"
@@ -88,17 +105,24 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument(
         "--train-minutes", type=float, default=0.0, help="safety time limit per variant (default 0 = none)"
     )
-    p.add_argument("--steps", type=int, default=None, help="training steps per variant (default 1400)")
+    p.add_argument("--steps", type=int, default=None, help="training steps per run (default 1000)")
+    p.add_argument(
+        "--runs", type=int, default=None, help="training runs (seeds 0..K-1) per trained variant (default 2)"
+    )
+    p.add_argument(
+        "--amp", choices=("none", "bf16"), default="none",
+        help="autocast of training (default none: float32, faster on CPUs without AMX, e.g. 1.7x here)",
+    )  # fmt: skip
     p.add_argument("--bootstrap", type=int, default=10_000, help="resamples of the paired intervals")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--workers", type=int, default=2, help="processes for building the data")
     args = p.parse_args(argv)
-    defaults = {"train_shapes": 100, "val_shapes": 10, "test_shapes": 40, "steps": 1400,
-                "variants": DEFAULT_VARIANTS}  # fmt: skip
-    for key, value in (QUICK if args.quick else defaults).items():
+    for key, value in (QUICK if args.quick else DEFAULTS).items():
         if getattr(args, key) is None:
             setattr(args, key, value)
     args.variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if args.runs < 1 or args.steps < 1:
+        p.error(f"--runs and --steps must be >= 1, got {args.runs} and {args.steps}")
     return args
 
 
@@ -117,87 +141,135 @@ def check_variants(args: argparse.Namespace) -> list[str]:
     return trained
 
 
+def run_dir(out: Path, run: int) -> Path:
+    """Run r's experiment folder (cells/, runs/, gen/, eval/ as `aonet experiment`); the baselines live in run 0's."""
+    return out / f"run{run}"
+
+
 def baseline_cell(
     kind: str, out: Path, data: Path, synsets: list[str], args: argparse.Namespace
 ) -> dict[str, Any]:
     """Write the retrieval or oracle meshes for the test split and score them (`aonet.baselines.run_baseline_cell`:
-    the oracle includes the retrieval's picks); cached in cells/all__<kind>.json."""
+    the oracle includes the retrieval's picks); retrieval embeds with run 0's model; cached in run0/cells/."""
     from aonet.baselines import run_baseline_cell
 
-    run = out / "runs" / "all" / args.retrieval_encoder
+    run = run_dir(out, 0) / "runs" / "all" / args.retrieval_encoder
     return run_baseline_cell(
-        out_dir=out, data_root=str(data), category="all", kind=kind, train_categories=synsets,
+        out_dir=run_dir(out, 0), data_root=str(data), category="all", kind=kind, train_categories=synsets,
         eval_categories=synsets, embedder=f"model:{run}" if kind == "retrieval" else None,
         embedder_variant=args.retrieval_encoder if kind == "retrieval" else None, limit=None, progress=True,
     )  # fmt: skip
 
 
-def paired_table(out: Path, cells: dict[str, Any], bootstrap: int) -> tuple[list[str], dict[str, Any]]:
-    """Markdown lines and data of the paired differences (a - b) over the same test shapes."""
-    from aonet.compare import paired_difference, paired_rows
+def per_shape(out: Path, variant: str, runs: int) -> list[list[dict[str, Any]]]:
+    """Each run's per-shape rows of `variant` (one list for a baseline, computed once)."""
     from aonet.evaluate import read_rows
 
-    pairs = [(v, "none") for v in cells if v not in (*BASELINES, "none")]
-    pairs += [(a, b) for a, b in (("none", "retrieval"), ("oracle", "none")) if a in cells and b in cells]
-    rows = {v: read_rows(out / "eval" / f"all__{v}" / "per_shape.csv") for v in cells}
-    header = ["a − b", *[f"Δ {label} [95%] (p)" for _, label, _ in METRICS], "shapes", "sd Δ IoU", "ρ IoU"]
+    count = 1 if variant in BASELINES else runs
+    return [read_rows(run_dir(out, r) / "eval" / f"all__{variant}" / "per_shape.csv") for r in range(count)]
+
+
+def run_matrix(rows: list[list[dict[str, Any]]], reference: list[dict[str, Any]], metric: str) -> Any:
+    """(K, n) values of `metric` of each run's rows, in the shape order of `reference` (`paired_rows`)."""
+    import numpy as np
+
+    from aonet.compare import paired_rows
+
+    return np.stack([paired_rows(reference, run_rows, metric)[1] for run_rows in rows])
+
+
+def paired_table(
+    out: Path, variants: list[str], runs: int, confidence: float = 0.95
+) -> tuple[list[str], dict[str, Any]]:
+    """Markdown lines and data of the differences a - b over the same test shapes and over training runs
+    (`aonet.compare.difference_over_runs`, the run spread pooled over the trained variants)."""
+
+    from aonet.compare import difference_over_runs, paired_rows, pooled_run_sd, run_means
+
+    pairs = [(v, "none") for v in variants if v not in (*BASELINES, "none")]
+    pairs += [
+        (a, b) for a, b in (("none", "retrieval"), ("oracle", "none")) if a in variants and b in variants
+    ]
+    rows = {v: per_shape(out, v, runs) for v in variants}
+    reference = rows["none" if "none" in rows else variants[0]][0]
+    strata = paired_rows(reference, reference, "iou")[2]
+    values = {(v, m): run_matrix(rows[v], reference, m) for v in variants for m, _, _ in METRICS}
+    trained = [v for v in variants if v not in BASELINES]
+    spread = {m: pooled_run_sd([run_means(values[v, m], strata) for v in trained]) for m, _, _ in METRICS}
+    header = [
+        "a − b",
+        *[f"Δ {label} [95%] (p)" for _, label, _ in METRICS],
+        "runs",
+        "shapes",
+        "se shapes / runs",
+    ]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]
-    data: dict[str, Any] = {}
+    data: dict[str, Any] = {"run_sd": {m: {"sd": sd, "df": df} for m, (sd, df) in spread.items()}}
     for a, b in pairs:
-        results = {}
-        for metric, _, _ in METRICS:
-            va, vb, strata = paired_rows(rows[a], rows[b], metric)
-            results[metric] = paired_difference(va, vb, strata, n_resamples=bootstrap)
+        results = {
+            m: difference_over_runs(
+                values[a, m], values[b, m], strata, run_sd=spread[m][0], run_df=spread[m][1],
+                fixed=(a in BASELINES, b in BASELINES), confidence=confidence,
+            )
+            for m, _, _ in METRICS
+        }  # fmt: skip
         data[f"{a} - {b}"] = {m: r.as_dict() for m, r in results.items()}
         cells_md = [
-            f"{r.mean:+.3f} [{r.ci[0]:+.3f}, {r.ci[1]:+.3f}] ({r.p_value:.3g})" for r in results.values()
+            f"{r.mean:+.3f} [{r.ci[0]:+.3f}, {r.ci[1]:+.3f}] ({r.p_value:.2g})" for r in results.values()
         ]
         iou = results["iou"]
         lines.append(
-            f"| {a} − {b} | " + " | ".join(cells_md) + f" | {iou.n} | {iou.sd:.3f} | {iou.correlation:.2f} |"
+            f"| {a} − {b} | " + " | ".join(cells_md) + f" | {iou.runs_a} / {iou.runs_b} | {iou.n} | "
+            f"{iou.se_shapes:.4f} / {iou.se_runs:.4f} |"
         )
+    sd, df = spread["iou"]
     lines += [
         "",
-        "Paired over the same test shapes: mean of the category means of per-shape differences a − b, "
-        f"[95% bootstrap interval resampling shapes within each category, {bootstrap} resamples], (two-sided "
-        "sign-flip permutation p-value). Chamfer: lower is better, so a negative Δ favours a. sd Δ IoU: "
-        "spread of the per-shape IoU differences; ρ IoU: correlation of the two variants' per-shape IoU. "
-        "The intervals cover test-shape sampling only, not the spread between training seeds.",
-    ]
+        "a − b: mean over a's runs of a run's mean of category means, minus the same for b (a baseline is one "
+        "result, computed from run 0). [95% t interval] and (p-value) over both test shapes (paired: the shapes "
+        "are shared) and training runs (run spread pooled over the trained variants: sd of a run's mean IoU "
+        + (f"{sd:.4f}, {df} degrees of freedom" if df else "not estimated with one run per variant: the interval "
+           "covers test shapes only")
+        + "); `aonet.compare.difference_over_runs`. Chamfer: lower is better, so a negative Δ favours a. se: the "
+        "standard errors of the IoU difference from shapes and from runs.",
+    ]  # fmt: skip
     return lines, data
 
 
-def marginal_tables(cells: dict[str, Any], synsets: list[str]) -> list[str]:
-    """Per-category test IoU of every variant, and the mean row of every metric."""
+def variant_tables(cells: dict[str, list[dict[str, Any]]], synsets: list[str]) -> list[str]:
+    """Per-category test IoU of every variant (mean over runs), and every metric's mean with each run's value."""
+    import numpy as np
 
-    def cell(est: dict[str, Any], digits: int = 3) -> str:
-        ci = est.get("ci")
-        return (
-            f"{est['mean']:.{digits}f} [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
-            if ci
-            else f"{est['mean']:.{digits}f}"
-        )
+    def over_runs(values: list[float], digits: int = 3) -> str:
+        if len(values) == 1:
+            return f"{values[0]:.{digits}f}"
+        return f"{np.mean(values):.{digits}f} ({', '.join(f'{v:.{digits}f}' for v in values)})"
 
+    names = {s: next(iter(cells.values()))[0]["test"][s]["name"] for s in synsets}
     lines = [
         "| category | " + " | ".join(cells) + " |",
         "|" + "|".join(["---"] + ["---:"] * len(cells)) + "|",
     ]
     for s in synsets:
-        name = next(iter(cells.values()))["test"][s]["name"]
-        lines.append(f"| {name} | " + " | ".join(cell(c["test"][s]["iou"]) for c in cells.values()) + " |")
-    lines.append("| **mean** | " + " | ".join(cell(c["test_mean"]["iou"]) for c in cells.values()) + " |")
+        lines.append(
+            f"| {names[s]} | "
+            + " | ".join(
+                f"{np.mean([c['test'][s]['iou']['mean'] for c in runs]):.3f}" for runs in cells.values()
+            )
+            + " |"
+        )
     lines += [
         "",
-        "Cells: test mesh IoU, mean [95% bootstrap interval over the category's test shapes]; the mean row "
-        "is the mean of category means (its interval resamples within each category).",
+        "Cells: test mesh IoU of the category, mean over the variant's runs.",
         "",
+        "| variant | " + " | ".join(label for _, label, _ in METRICS) + " | val IoU |",
+        "|" + "|".join(["---"] + ["---:"] * (len(METRICS) + 1)) + "|",
     ]
-    lines += [
-        "| variant | " + " | ".join(label for _, label, _ in METRICS) + " |",
-        "|" + "|".join(["---"] + ["---:"] * len(METRICS)) + "|",
-    ]
-    for v, c in cells.items():
-        lines.append(f"| {v} | " + " | ".join(cell(c["test_mean"][m], d) for m, _, d in METRICS) + " |")
+    for v, runs in cells.items():
+        metrics = [over_runs([c["test_mean"][m]["mean"] for c in runs], d) for m, _, d in METRICS]
+        val = [c["val_iou"] for c in runs if c["val_iou"] == c["val_iou"]]  # NaN for a baseline
+        lines.append(f"| {v} | " + " | ".join(metrics) + f" | {over_runs(val) if val else '–'} |")
+    lines += ["", "Cells: mean of category means over the runs (each run's value, seed 0, 1, ...)."]
     return lines
 
 
@@ -208,7 +280,6 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from aonet.data import SYNSETS, BuildSettings, build_synthetic
-    from aonet.evaluate import format_table
     from aonet.experiment import run_cell
     from aonet.extract import ExtractOptions
     from aonet.log import setup_logging
@@ -221,29 +292,35 @@ def main(argv: list[str] | None = None) -> int:
     counts = (args.train_shapes, args.val_shapes, args.test_shapes)
     settings = BuildSettings(n_views=8, img_size=64, n_points=30_000, n_surface=30_000)
     build_synthetic(data, list(SYNSETS), sum(counts), settings, workers=args.workers, splits=counts)
-    print(f"data ready in {time.monotonic() - t0:.0f} s", flush=True)
+    seconds: dict[str, float] = {"data": time.monotonic() - t0}
+    print(f"data ready in {seconds['data']:.0f} s", flush=True)
     synsets = sorted(SYNSETS.values())
-    cells: dict[str, Any] = {}
-    seconds: dict[str, float] = {}
-    for variant in [*trained, *(b for b in BASELINES if b in args.variants)]:
+    cells: dict[str, list[dict[str, Any]]] = {}
+    jobs = [
+        (v, r) for r in range(args.runs) for v in trained
+    ]  # run by run: a stopped benchmark has whole runs
+    jobs[len(trained) :] = [*[(b, 0) for b in BASELINES if b in args.variants], *jobs[len(trained) :]]
+    for variant, r in jobs:
         t = time.monotonic()
         if variant in BASELINES:
-            cells[variant] = baseline_cell(variant, out, data, synsets, args)
+            cell = baseline_cell(variant, out, data, synsets, args)
         else:
-            cells[variant] = run_cell(
-                out_dir=out, data_root=str(data), category="all", train_categories=synsets,
-                eval_categories=synsets, variant=variant, preset="tiny",
-                overrides=[*OVERRIDES, f"train.max_time={args.train_minutes * 60:.0f}"], max_steps=args.steps,
-                generate_options=ExtractOptions(resolution0=32, upsampling_steps=1), limit=None, progress=True,
+            cell = run_cell(
+                out_dir=run_dir(out, r), data_root=str(data), category="all", train_categories=synsets,
+                eval_categories=synsets, variant=variant, preset="tiny", overrides=run_overrides(args, r),
+                max_steps=args.steps, generate_options=ExtractOptions(resolution0=32, upsampling_steps=1),
+                limit=None, progress=True,
             )  # fmt: skip
-        seconds[variant] = time.monotonic() - t
+        cells.setdefault(variant, []).append(cell)
+        label = variant if variant in BASELINES else f"{variant} run {r}"
+        seconds[label] = time.monotonic() - t
         print(
-            f"{variant}: {seconds[variant]:.0f} s, mean test IoU {cells[variant]['test_mean']['iou']['mean']:.3f}",
+            f"{label}: {seconds[label]:.0f} s, mean test IoU {cell['test_mean']['iou']['mean']:.3f}",
             flush=True,
         )
     order = [v for v in (*BASELINES, *trained) if v in cells]
     cells = {v: cells[v] for v in order}
-    paired_lines, paired = paired_table(out, cells, args.bootstrap)
+    paired_lines, paired = paired_table(out, order, args.runs)
     budget = f"{args.steps} training steps" + (
         f" or {args.train_minutes:g} min" if args.train_minutes else ""
     )
@@ -251,34 +328,28 @@ def main(argv: list[str] | None = None) -> int:
         "# Synthetic 13-category quality (CPU)",
         "",
         f"{args.train_shapes} / {args.val_shapes} / {args.test_shapes} train / val / test shapes per category, "
-        f"all-class models, {budget} each; total {time.monotonic() - t0:.0f} s "
-        f"({', '.join(f'{v} {s:.0f} s' for v, s in seconds.items())}).",
+        f"all-class models, {args.runs} run(s) (seeds 0-{args.runs - 1}) per trained variant, {budget} each "
+        f"(amp {args.amp}); total {time.monotonic() - t0:.0f} s "
+        f"({', '.join(f'{k} {v:.0f} s' for k, v in seconds.items())}; a cell found finished is not timed again).",
         "",
-        "## Paired differences",
+        "## Differences",
         "",
         *paired_lines,
         "",
         "## Per variant",
         "",
-        *marginal_tables(cells, synsets),
+        *variant_tables(cells, synsets),
+        "",
+        "Per-category tables with intervals: `eval/all__<variant>/` of each run folder.",
         "",
     ]
-    for variant in cells:
-        summary = json.loads((out / "eval" / f"all__{variant}" / "summary.json").read_text())
-        lines += [format_table(summary, title=f"{variant}"), ""]
     (out / "quality.md").write_text("\n".join(lines))
+    summary = {
+        k: [{"test": c["test"], "mean": c["test_mean"], "val_iou": c["val_iou"]} for c in v]
+        for k, v in cells.items()
+    }
     (out / "quality.json").write_text(
-        json.dumps(
-            {
-                "variants": {
-                    k: {"test": v["test"], "mean": v["test_mean"], "val_iou": v["val_iou"]}
-                    for k, v in cells.items()
-                },
-                "paired": paired,
-                "seconds": seconds,
-            },
-            indent=2,
-        )
+        json.dumps({"variants": summary, "paired": paired, "seconds": seconds}, indent=2)
     )
     print("\n".join(lines[: 8 + len(paired_lines)]))
     print(f"written: {out / 'quality.md'}")

@@ -1,5 +1,7 @@
 """Paired comparison (`aonet.compare`) against a naive loop implementation, exact enumeration and normal theory;
-a known shift is found where marginal intervals overlap; independent noise gives an interval around 0."""
+a known shift is found where marginal intervals overlap; independent noise gives an interval around 0. The
+interval over training runs (`difference_over_runs`) is checked by its coverage on simulated experiments whose
+run and shape spreads are known."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import itertools
 import numpy as np
 import pytest
 
-from aonet.compare import paired_difference, paired_rows
+from aonet.compare import difference_over_runs, paired_difference, paired_rows, pooled_run_sd, run_means
 from aonet.errors import AonetError
 
 
@@ -111,3 +113,63 @@ def test_bad_inputs_are_refused():
         paired_rows(rows_a, rows_b[:1], "iou")
     with pytest.raises(AonetError, match="no 'fscore' column"):
         paired_rows(rows_a, rows_b, "fscore")
+
+
+def simulated_runs(rng, runs, shift, run_sd, strata):
+    """(runs, n) scores of two variants on shared shapes: shape difficulty (sd 0.15, shared), an offset per run
+    (sd run_sd, the training-run spread) and per-shape noise of each run (sd 0.05); b = a's model + shift."""
+    difficulty = 0.5 + 0.15 * rng.standard_normal(len(strata))
+
+    def variant(delta):
+        offsets = run_sd * rng.standard_normal((runs, 1))
+        return difficulty + delta + offsets + 0.05 * rng.standard_normal((runs, len(strata)))
+
+    return variant(shift), variant(0.0)
+
+
+def test_pooled_run_sd_and_run_means_known_values():
+    sd, df = pooled_run_sd(
+        [[1.0, 3.0], [2.0, 2.0, 5.0], [7.0]]
+    )  # squares 2 + 6, df 1 + 2; one run adds nothing
+    assert df == 3 and sd == pytest.approx(np.sqrt(8 / 3))
+    assert pooled_run_sd([[1.0], [2.0]]) == (pytest.approx(np.nan, nan_ok=True), 0)
+    values = np.array([[1.0, 3.0, 10.0], [0.0, 0.0, 4.0]])
+    np.testing.assert_allclose(run_means(values, ["x", "x", "y"]), [(2.0 + 10.0) / 2, (0.0 + 4.0) / 2])
+
+
+def test_difference_over_runs_known_answer_and_terms():
+    strata = ["x", "x", "x", "y", "y"]
+    a = np.array([[0.5, 0.6, 0.7, 0.2, 0.4], [0.6, 0.7, 0.8, 0.3, 0.5]])
+    b = np.array([[0.4, 0.6, 0.5, 0.1, 0.4]])
+    result = difference_over_runs(a, b, strata, run_sd=0.03, run_df=4)
+    assert result.mean == pytest.approx(run_means(a, strata).mean() - run_means(b, strata).mean())
+    d = a.mean(axis=0) - b[0]
+    se_shapes = np.sqrt(d[:3].var(ddof=1) / 3 + d[3:].var(ddof=1) / 2) / 2
+    assert result.se_shapes == pytest.approx(se_shapes)
+    assert result.se_runs == pytest.approx(0.03 * np.sqrt(1 / 2 + 1 / 1))
+    assert result.ci[0] < result.mean < result.ci[1] and (result.runs_a, result.runs_b, result.n) == (2, 1, 5)
+    fixed_b = difference_over_runs(a, b, strata, run_sd=0.03, run_df=4, fixed=(False, True))
+    assert fixed_b.se_runs == pytest.approx(0.03 * np.sqrt(1 / 2))
+    shapes_only = difference_over_runs(a, b, strata, run_sd=float("nan"), run_df=0)
+    assert shapes_only.se_runs == 0.0 and shapes_only.ci[1] - shapes_only.ci[0] < result.ci[1] - result.ci[0]
+    with pytest.raises(AonetError, match="shapes"):
+        difference_over_runs(a, b[:, :4], strata[:4], run_sd=0.03, run_df=4)
+
+
+def test_interval_over_runs_covers_the_truth_and_the_shapes_only_one_does_not():
+    """Simulated experiments (3 runs a side, 13 x 20 shapes, run sd 0.02 as large as the effects): the 95%
+    interval with the pooled run spread covers the true shift in ~95% of them; the interval over shapes alone,
+    blind to run spread, covers it far less often."""
+    rng = np.random.default_rng(0)
+    strata = np.repeat(np.arange(13), 20)
+    covered = covered_shapes_only = 0
+    trials = 600
+    for _ in range(trials):
+        a, b = simulated_runs(rng, 3, 0.02, 0.02, strata)
+        sd, df = pooled_run_sd([run_means(a, strata), run_means(b, strata)])
+        full = difference_over_runs(a, b, strata, run_sd=sd, run_df=df)
+        shapes_only = difference_over_runs(a, b, strata, run_sd=float("nan"), run_df=0)
+        covered += full.ci[0] <= 0.02 <= full.ci[1]
+        covered_shapes_only += shapes_only.ci[0] <= 0.02 <= shapes_only.ci[1]
+    assert 0.92 <= covered / trials <= 0.98
+    assert covered_shapes_only / trials < 0.7
