@@ -296,10 +296,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"data ready in {seconds['data']:.0f} s", flush=True)
     synsets = sorted(SYNSETS.values())
     cells: dict[str, list[dict[str, Any]]] = {}
-    jobs = [
-        (v, r) for r in range(args.runs) for v in trained
-    ]  # run by run: a stopped benchmark has whole runs
-    jobs[len(trained) :] = [*[(b, 0) for b in BASELINES if b in args.variants], *jobs[len(trained) :]]
+    runs = [[(v, r) for v in trained] for r in range(args.runs)]  # run by run: a stop leaves whole runs
+    baselines = [(b, 0) for b in BASELINES if b in args.variants]  # after run 0: retrieval embeds with it
+    jobs = [*runs[0], *baselines, *(job for run in runs[1:] for job in run)]
     for variant, r in jobs:
         t = time.monotonic()
         if variant in BASELINES:
