@@ -32,6 +32,7 @@ __all__ = [
     "COMPARED_METRICS",
     "PairedDifference",
     "RunsDifference",
+    "compare_evaluation_runs",
     "compare_evaluations",
     "compare_rows",
     "difference_over_runs",
@@ -376,6 +377,22 @@ def _settings(path: Path) -> dict[str, Any] | None:
     return recorded if isinstance(recorded, dict) else None
 
 
+def _check_settings(paths: Sequence[str | os.PathLike]) -> None:
+    """Refuse evaluations scored with other settings than the first one's (where both record them)."""
+    first = _settings(Path(paths[0]))
+    for other in paths[1:]:
+        settings = _settings(Path(other))
+        if first is None or settings is None:
+            continue
+        differ = [k for k in SETTINGS_COMPARED if first.get(k) != settings.get(k)]
+        if differ:
+            k = differ[0]
+            raise AonetError(
+                f"{paths[0]} and {other} were scored with other settings ({k}: {first.get(k)!r} vs "
+                f"{settings.get(k)!r}); score both with the same `aonet eval` options"
+            )
+
+
 def compare_evaluations(
     eval_a: str | os.PathLike, eval_b: str | os.PathLike, *, n_resamples: int = 10_000, seed: int = 0
 ) -> dict[str, Any]:
@@ -391,15 +408,7 @@ def compare_evaluations(
         AonetError: a folder without rows, different shape sets, different evaluation settings.
     """
     rows_a, rows_b = evaluation_rows(eval_a), evaluation_rows(eval_b)
-    settings_a, settings_b = _settings(Path(eval_a)), _settings(Path(eval_b))
-    if settings_a is not None and settings_b is not None:
-        differ = [k for k in SETTINGS_COMPARED if settings_a.get(k) != settings_b.get(k)]
-        if differ:
-            k = differ[0]
-            raise AonetError(
-                f"{eval_a} and {eval_b} were scored with other settings ({k}: {settings_a.get(k)!r} vs "
-                f"{settings_b.get(k)!r}); score both with the same `aonet eval` options"
-            )
+    _check_settings([eval_a, eval_b])
     metrics = compare_rows(rows_a, rows_b, n_resamples=n_resamples, seed=seed)
     return {
         "a": str(eval_a),
@@ -410,11 +419,56 @@ def compare_evaluations(
     }
 
 
+def compare_evaluation_runs(
+    evals_a: Sequence[str | os.PathLike], evals_b: Sequence[str | os.PathLike], *, confidence: float = 0.95
+) -> dict[str, Any]:
+    """Difference A - B of two variants trained several times each (one `aonet eval` folder per training run),
+    over the shapes and the runs (`difference_over_runs`, the run spread pooled over A's and B's runs).
+
+    Every folder must cover the same shapes, scored with the same settings. With one run on both sides the
+    interval covers test shapes only (as `compare_evaluations`, but a t interval).
+
+    Returns:
+        {"a": [paths], "b": [paths], "n_shapes", "n_categories", "metrics": {metric: {"a": mean over A's runs of
+        a run's score, "b": the same for B, "runs_a_scores", "runs_b_scores", **RunsDifference.as_dict()}}}.
+
+    Raises:
+        AonetError: a folder without rows, shape sets that differ, other evaluation settings.
+    """
+    if not evals_a or not evals_b:
+        raise AonetError("compare: each side needs at least one evaluation folder")
+    rows = [evaluation_rows(path) for path in (*evals_a, *evals_b)]
+    _check_settings([*evals_a, *evals_b])
+    reference = rows[0]
+    metrics: dict[str, Any] = {}
+    for metric, _ in COMPARED_METRICS:
+        strata = paired_rows(reference, reference, metric)[2]
+        values = np.stack([paired_rows(reference, r, metric)[1] for r in rows])
+        a, b = values[: len(evals_a)], values[len(evals_a) :]
+        scores_a, scores_b = run_means(a, strata), run_means(b, strata)
+        sd, df = pooled_run_sd([scores_a, scores_b])
+        diff = difference_over_runs(a, b, strata, run_sd=sd, run_df=df, confidence=confidence)
+        metrics[metric] = {
+            "a": float(scores_a.mean()), "b": float(scores_b.mean()), "runs_a_scores": scores_a.tolist(),
+            "runs_b_scores": scores_b.tolist(), **diff.as_dict(),
+        }  # fmt: skip
+    return {
+        "a": [str(p) for p in evals_a],
+        "b": [str(p) for p in evals_b],
+        "n_shapes": len(reference),
+        "n_categories": len({str(r["synset"]) for r in reference}),
+        "metrics": metrics,
+    }
+
+
 def format_comparison(result: dict[str, Any], *, label_a: str = "A", label_b: str = "B") -> str:
-    """Markdown table of a `compare_evaluations` result: per metric the two means, a - b [interval], p."""
+    """Markdown table of a `compare_evaluations` or `compare_evaluation_runs` result: per metric the two means,
+    a - b [interval], p."""
     labels = dict(COMPARED_METRICS)
     first = next(iter(result["metrics"].values()))
     confidence = int(round(100 * first["confidence"]))
+    if "runs_a" in first:
+        return _format_runs(result, labels, confidence, label_a, label_b)
     lines = [
         f"A = {result['a']}, B = {result['b']}: {result['n_shapes']} shapes in {result['n_categories']} categories",
         "",
@@ -433,4 +487,36 @@ def format_comparison(result: dict[str, Any], *, label_a: str = "A", label_b: st
         f"({first['n_resamples']} resamples), p a two-sided sign-flip permutation test. Shape pairs with an "
         "undefined (NaN) score on either side are left out. Chamfer: lower is better.",
     ]
+    return "\n".join(lines) + "\n"
+
+
+def _format_runs(
+    result: dict[str, Any], labels: dict[str, str], confidence: int, label_a: str, label_b: str
+) -> str:
+    """`format_comparison` of a `compare_evaluation_runs` result."""
+    first = next(iter(result["metrics"].values()))
+    lines = [
+        f"A = {', '.join(result['a'])}",
+        f"B = {', '.join(result['b'])}",
+        f"{first['runs_a']} / {first['runs_b']} runs, {result['n_shapes']} shapes in {result['n_categories']} "
+        "categories",
+        "",
+        f"| metric | {label_a} | {label_b} | {label_a} − {label_b} [{confidence}%] | p | se shapes / runs | df |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for metric, r in result["metrics"].items():
+        lines.append(
+            f"| {labels.get(metric, metric)} | {r['a']:.4f} | {r['b']:.4f} | {r['mean']:+.4f} "
+            f"[{r['ci'][0]:+.4f}, {r['ci'][1]:+.4f}] | {r['p_value']:.3g} | {r['se_shapes']:.4f} / "
+            f"{r['se_runs']:.4f} | {r['df']:.1f} |"
+        )
+    estimated = first["runs_a"] > 1 or first["runs_b"] > 1
+    lines += [
+        "",
+        "A and B: the mean over their runs of a run's mean of category means. The interval is a t interval over "
+        "test shapes (paired: the shapes are shared) and "
+        + ("training runs (the between-run spread pooled over A's and B's runs)" if estimated else
+           "not over training runs (one run each: their spread is not estimated)")
+        + "; `aonet.compare.difference_over_runs`. Chamfer: lower is better.",
+    ]  # fmt: skip
     return "\n".join(lines) + "\n"

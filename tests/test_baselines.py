@@ -172,28 +172,27 @@ def test_retrieve_bad_inputs_are_one_line_errors(data, encoder_run, tmp_path, ca
     assert not (tmp_path / "o").exists() and not (tmp_path / "out").exists()  # nothing written
 
 
-def test_compare_refuses_what_cannot_be_paired(tmp_path, capsys):
+def write_evaluation(folder: Path, shapes: list[str], iou: float | list[float] = 0.5, **settings) -> Path:
+    """An `aonet eval` folder of chair shapes `shapes` (per_shape.csv with the given IoU, eval_settings.json)."""
     from aonet.evalrows import CSV_NAME, FLOAT_FIELDS, ROW_FIELDS, SETTINGS_NAME, write_rows
 
+    folder.mkdir()
+    ious = [iou] * len(shapes) if isinstance(iou, float) else iou
+    scores = {"chamfer_l1": 0.1, "chamfer_l1_x10": 1.0, "normal_consistency": 0.8, "fscore": 0.3}
+    blank = {**dict.fromkeys(ROW_FIELDS, ""), **dict.fromkeys(FLOAT_FIELDS, 0.0), "synset": "03001627"}
+    rows = [
+        {**blank, **scores, "iou": v, "model": m, "empty": False, "missing": False, "unreadable": False}
+        for m, v in zip(shapes, ious, strict=True)
+    ]
+    write_rows(rows, folder / CSV_NAME)
+    recorded = {"data": "/d", "split": "test", "n_samples": 100, "seed": 0, "fscore_threshold": 0.01}
+    (folder / SETTINGS_NAME).write_text(json.dumps({**recorded, **settings}))
+    return folder
+
+
+def test_compare_refuses_what_cannot_be_paired(tmp_path, capsys):
     def evaluation(name: str, shapes: list[str], **settings) -> Path:
-        folder = tmp_path / name
-        folder.mkdir()
-        scores = {
-            "iou": 0.5,
-            "chamfer_l1": 0.1,
-            "chamfer_l1_x10": 1.0,
-            "normal_consistency": 0.8,
-            "fscore": 0.3,
-        }
-        blank = {**dict.fromkeys(ROW_FIELDS, ""), **dict.fromkeys(FLOAT_FIELDS, 0.0), "synset": "03001627"}
-        rows = [
-            {**blank, **scores, "model": m, "empty": False, "missing": False, "unreadable": False}
-            for m in shapes
-        ]
-        write_rows(rows, folder / CSV_NAME)
-        recorded = {"data": "/d", "split": "test", "n_samples": 100, "seed": 0, "fscore_threshold": 0.01}
-        (folder / SETTINGS_NAME).write_text(json.dumps({**recorded, **settings}))
-        return folder
+        return write_evaluation(tmp_path / name, shapes, **settings)
 
     a, b = evaluation("a", ["m1", "m2"]), evaluation("b", ["m1", "m3"])
     assert_clean_failure(run_cli(["compare", a, b], capsys), EXIT_USAGE, "different shapes", "m2")
@@ -208,6 +207,33 @@ def test_compare_refuses_what_cannot_be_paired(tmp_path, capsys):
     same = evaluation("same", ["m2", "m1"], seed=3)  # another order and seed: paired by name, compared
     result = run_cli(["compare", a, same], capsys)
     assert result.code == 0 and "| IoU ↑ | 0.5000 | 0.5000 | +0.0000" in result.stdout
+
+
+def test_compare_over_training_runs(tmp_path, capsys):
+    """Comma-joined folders are runs of one variant: the difference of the run means, an interval over shapes and
+    runs (wider than over shapes alone), and the same refusals as for one run each."""
+    shapes = [f"m{i}" for i in range(6)]
+    base = np.linspace(0.3, 0.8, 6)
+    runs_a = [
+        write_evaluation(tmp_path / f"a{r}", shapes, list(base + 0.1 + d)) for r, d in enumerate((0, 0.02))
+    ]
+    runs_b = [write_evaluation(tmp_path / f"b{r}", shapes, list(base + d)) for r, d in enumerate((0, 0.04))]
+    joined = [",".join(str(p) for p in runs) for runs in (runs_a, runs_b)]
+    result = run_cli(["compare", *joined, "--json", tmp_path / "runs.json"], capsys)
+    assert result.code == 0 and "2 / 2 runs, 6 shapes in 1 categories" in result.stdout
+    iou = json.loads((tmp_path / "runs.json").read_text())["metrics"]["iou"]
+    assert iou["mean"] == pytest.approx(0.11 - 0.02) and iou["a"] == pytest.approx(np.mean(base) + 0.11)
+    assert iou["runs_b_scores"] == pytest.approx([np.mean(base), np.mean(base) + 0.04])
+    # pooled run spread of (0, 0.02) and (0, 0.04) around their means: sd sqrt((0.02^2 + 0.04^2) / 2 / 2)
+    assert iou["run_sd"] == pytest.approx(np.sqrt((0.02**2 + 0.04**2) / 4)) and iou["se_runs"] > 0
+    assert iou["ci"][0] < iou["mean"] < iou["ci"][1]
+    other = write_evaluation(tmp_path / "other", shapes, n_samples=5)
+    refused = run_cli(["compare", f"{joined[0]},{other}", joined[1]], capsys)
+    assert_clean_failure(refused, EXIT_USAGE, "n_samples", "other")
+    fewer = write_evaluation(tmp_path / "fewer", shapes[:5])
+    assert_clean_failure(
+        run_cli(["compare", joined[0], f"{fewer},{runs_b[0]}"], capsys), EXIT_USAGE, "different shapes"
+    )
 
 
 def test_experiment_refuses_bad_baselines_before_training(data, tmp_path, capsys, monkeypatch):

@@ -110,10 +110,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "shapes, scored with the same data, split, --n-samples and --fscore-threshold) and print, per metric, "
         "both means and the paired difference A - B: mean over categories of the category means of the "
         "per-shape differences, a 95%% bootstrap interval resampling shapes within each category and a "
-        "sign-flip permutation p-value. Refused when the two cover different shapes.",
+        "sign-flip permutation p-value. Refused when the two cover different shapes. Several training runs "
+        "of a variant (seeds): give their folders joined by commas (EVAL_A = a0/eval,a1/eval); the difference "
+        "is then the mean over A's runs minus the mean over B's, with a 95%% t interval over shapes and runs "
+        "(the between-run spread pooled over both sides).",
     )
-    p.add_argument("eval_a", metavar="EVAL_A", help="evaluation folder A (or its per_shape.csv)")
-    p.add_argument("eval_b", metavar="EVAL_B", help="evaluation folder B (or its per_shape.csv)")
+    p.add_argument(
+        "eval_a",
+        metavar="EVAL_A",
+        help="evaluation folder A (or its per_shape.csv); several runs: comma-joined",
+    )
+    p.add_argument(
+        "eval_b",
+        metavar="EVAL_B",
+        help="evaluation folder B (or its per_shape.csv); several runs: comma-joined",
+    )
     p.add_argument(
         "--resamples", type=positive_int, default=10_000, help="bootstrap and permutation draws (10000)"
     )
@@ -176,9 +187,13 @@ def run_oracle(args: argparse.Namespace) -> int:
 
 
 def run_compare(args: argparse.Namespace) -> int:
-    from aonet.compare import compare_evaluations, format_comparison
+    from aonet.compare import compare_evaluation_runs, compare_evaluations, format_comparison
 
-    result = compare_evaluations(args.eval_a, args.eval_b, n_resamples=args.resamples, seed=args.seed)
+    runs_a, runs_b = ([path for path in side.split(",") if path] for side in (args.eval_a, args.eval_b))
+    if len(runs_a) == len(runs_b) == 1:
+        result = compare_evaluations(runs_a[0], runs_b[0], n_resamples=args.resamples, seed=args.seed)
+    else:
+        result = compare_evaluation_runs(runs_a, runs_b)
     print(format_comparison(result), end="")
     if args.json:
         from aonet.fileio import atomic_write_json
