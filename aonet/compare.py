@@ -41,6 +41,7 @@ __all__ = [
     "paired_difference",
     "paired_rows",
     "pooled_run_sd",
+    "run_matrix",
     "run_means",
 ]
 
@@ -230,8 +231,7 @@ def difference_over_runs(
     run_sd comes from `pooled_run_sd` over all variants of an experiment (two or three runs per variant estimate
     one variant's spread poorly; pooling assumes the variants spread alike), and pairs of runs are treated as
     independent even where they share a seed (conservative if same-seed runs correlate). The interval is
-    mean +- t(df) se with
-    Welch-Satterthwaite df from run_df and the shapes' n - strata.
+    mean +- t(df) se with Welch-Satterthwaite df from run_df and the shapes' n - strata.
 
     Args:
         a, b: (K_a, n), (K_b, n) per-shape scores of each run (the same shapes in the same order; `paired_rows`).
@@ -263,11 +263,7 @@ def difference_over_runs(
     se = float(np.hypot(se_shapes, se_runs))
     terms = [(se_runs**4 / run_df) if se_runs > 0 else 0.0, (se_shapes**4 / shape_df) if shape_df else 0.0]
     df = se**4 / sum(terms) if sum(terms) > 0 else float("inf")
-    t = (
-        float(stats.t.ppf(0.5 + confidence / 2, df))
-        if np.isfinite(df)
-        else float(stats.norm.ppf(0.5 + confidence / 2))
-    )
+    t = float(stats.t.ppf(0.5 + confidence / 2, df))  # df = inf: the normal quantile
     p = float(2 * stats.t.sf(abs(mean) / se, df)) if se > 0 else float(mean == 0)
     return RunsDifference(
         mean=mean, ci=(mean - t * se, mean + t * se), p_value=p, se_shapes=se_shapes, se_runs=se_runs,
@@ -306,6 +302,15 @@ def paired_rows(
     except KeyError:
         raise AonetError(f"paired comparison: rows have no {metric!r} column") from None
     return a, b, [k[0] for k in keys]
+
+
+def run_matrix(
+    reference: Sequence[dict[str, Any]], runs: Sequence[Sequence[dict[str, Any]]], metric: str
+) -> tuple[np.ndarray, list[str]]:
+    """(K, n) values of `metric` of K runs' per-shape rows in the shape order of `reference`, and each shape's
+    synset (`paired_rows` matches every run to `reference`; it raises where the shapes differ)."""
+    strata = paired_rows(reference, reference, metric)[2]
+    return np.stack([paired_rows(reference, rows, metric)[1] for rows in runs]), strata
 
 
 def _stratified_mean(values: np.ndarray, strata: Sequence[Any]) -> float:
@@ -442,8 +447,7 @@ def compare_evaluation_runs(
     reference = rows[0]
     metrics: dict[str, Any] = {}
     for metric, _ in COMPARED_METRICS:
-        strata = paired_rows(reference, reference, metric)[2]
-        values = np.stack([paired_rows(reference, r, metric)[1] for r in rows])
+        values, strata = run_matrix(reference, rows, metric)
         a, b = values[: len(evals_a)], values[len(evals_a) :]
         scores_a, scores_b = run_means(a, strata), run_means(b, strata)
         sd, df = pooled_run_sd([scores_a, scores_b])

@@ -169,22 +169,13 @@ def per_shape(out: Path, variant: str, runs: int) -> list[list[dict[str, Any]]]:
     return [read_rows(run_dir(out, r) / "eval" / f"all__{variant}" / "per_shape.csv") for r in range(count)]
 
 
-def run_matrix(rows: list[list[dict[str, Any]]], reference: list[dict[str, Any]], metric: str) -> Any:
-    """(K, n) values of `metric` of each run's rows, in the shape order of `reference` (`paired_rows`)."""
-    import numpy as np
-
-    from aonet.compare import paired_rows
-
-    return np.stack([paired_rows(reference, run_rows, metric)[1] for run_rows in rows])
-
-
 def paired_table(
     out: Path, variants: list[str], runs: int, confidence: float = 0.95
 ) -> tuple[list[str], dict[str, Any]]:
     """Markdown lines and data of the differences a - b over the same test shapes and over training runs
     (`aonet.compare.difference_over_runs`, the run spread pooled over the trained variants)."""
 
-    from aonet.compare import difference_over_runs, paired_rows, pooled_run_sd, run_means
+    from aonet.compare import difference_over_runs, pooled_run_sd, run_matrix, run_means
 
     pairs = [(v, "none") for v in variants if v not in (*BASELINES, "none")]
     pairs += [
@@ -192,8 +183,8 @@ def paired_table(
     ]
     rows = {v: per_shape(out, v, runs) for v in variants}
     reference = rows["none" if "none" in rows else variants[0]][0]
-    strata = paired_rows(reference, reference, "iou")[2]
-    values = {(v, m): run_matrix(rows[v], reference, m) for v in variants for m, _, _ in METRICS}
+    values = {(v, m): run_matrix(reference, rows[v], m)[0] for v in variants for m, _, _ in METRICS}
+    strata = run_matrix(reference, [reference], "iou")[1]
     trained = [v for v in variants if v not in BASELINES]
     spread = {m: pooled_run_sd([run_means(values[v, m], strata) for v in trained]) for m, _, _ in METRICS}
     header = [
