@@ -26,22 +26,22 @@ What it does (every stage resumes if --out is reused: finished cells are kept in
 Why several runs: with one run per variant an interval over test shapes says nothing about training-run
 variance, and that is as large as the variant differences. Two trainings of `none` at the former setting
 (constant lr 1e-3, 1,400 steps, bf16, same seed; training is not bit-reproducible) scored 0.418 and 0.452 mean
-IoU, +0.034 [+0.027, +0.042] over shapes alone; at this setting (cosine decay, 1,000 steps, fp32) seeds 0 and 1
-scored 0.428 and 0.448 (BENCHMARKS.md "Quality"). The decay did not remove that spread (sd of a run's mean IoU
-~0.015), so --runs K measures it and the interval widens by it. Why 20 test shapes per category (260): the shape
-part of the standard error of a paired difference is 0.0057 at 260 shapes (0.0041 at 520), small beside the run
-part, 0.015 sqrt(2 / K); the time goes to runs instead.
+IoU, +0.034 [+0.027, +0.042] over shapes alone; at this setting (cosine decay, 1,000 steps, fp32) seeds 0, 1
+and 2 scored 0.428, 0.448 and 0.453 (BENCHMARKS.md "Quality"). The decay did not remove that spread (sd of a
+run's mean IoU 0.013), so --runs K measures it and the interval widens by it. Why 20 test shapes per category
+(260): the shape part of the standard error of a paired difference is 0.0057 at 260 shapes (0.0041 at 520), small
+beside the run part, 0.013 sqrt(2 / K); the time goes to runs instead.
 
 What it can separate: with the default 2 runs per variant (run spread pooled over the four trained variants: 4
-degrees of freedom) the 95% interval's half-width is about 0.04 mean IoU, so only a true difference of about
-0.05 or more shows with its interval above 0. For a half-width under 0.02 it needs about 10 runs per variant
-(--runs 10: ~13 h on these cores), and for 80% power at a true 0.02 about 13 runs with 40 test shapes per
-category: far beyond the 3 h budget on 2 cores.
+degrees of freedom) the 95% interval's half-width is about 0.036 mean IoU, so a true difference of about 0.04-0.05
+shows with its interval above 0, a true 0.02 only about 1 time in 8. A half-width under 0.02 needs about 6 runs
+per variant (--runs 6: ~8 h on these cores); 80% power at a true 0.02 about 11 runs with 40 test shapes per
+category (~16 h): far beyond the 3 h budget on 2 cores.
 
 Budget (default, 2 cores; the run prints what each cell took; estimated from measured parts, BENCHMARKS.md
-"Quality", not measured as a whole): data ~3 min; per run: none / attn12 / attn34 ~17-18 min each (1,000 steps
+"Quality", not measured as a whole): data ~3 min; per run: none / attn12 / attn34 ~16 min each (1,000 steps
 at ~0.76 s, a validation, 260 meshes and scores ~3 min), xattn ~23 min (~1.12 s a step); retrieval ~3 min,
-oracle ~7 min: about 2.7 h for the six variants. `--quick` (30 / 4 / 10 shapes per category, none and attn34, 2
+oracle ~7 min: about 2.6 h for the six variants. `--quick` (30 / 4 / 10 shapes per category, none and attn34, 2
 runs of 100 steps each, retrieval, oracle) checks the pipeline end to end; its models see 100 steps, so its
 numbers are not a result.
 
