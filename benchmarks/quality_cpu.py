@@ -111,9 +111,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     p.add_argument(
         "--amp", choices=("none", "bf16"), default="none",
-        help="autocast of training (default none: float32, faster on CPUs without AMX, e.g. 1.7x here)",
+        help="autocast of training (default none: float32, faster on CPUs without AMX, 1.6x on machine B)",
     )  # fmt: skip
-    p.add_argument("--bootstrap", type=int, default=10_000, help="resamples of the paired intervals")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--workers", type=int, default=2, help="processes for building the data")
     args = p.parse_args(argv)
@@ -139,6 +138,30 @@ def check_variants(args: argparse.Namespace) -> list[str]:
     if "retrieval" in args.variants and args.retrieval_encoder not in trained:
         trained.insert(0, args.retrieval_encoder)  # its run is needed; it is trained and scored too
     return trained
+
+
+def check_settings(out: Path, args: argparse.Namespace) -> None:
+    """Record in --out/settings.json what the cached cells depend on, and refuse an --out made with other settings
+    (its cells would be reused as they are). --runs and --variants may change: a run is its seed, and the
+    baselines recompute when their embedder changes."""
+    settings = {
+        "shapes": [args.train_shapes, args.val_shapes, args.test_shapes], "steps": args.steps, "amp": args.amp,
+        "train_minutes": args.train_minutes, "overrides": OVERRIDES,
+    }  # fmt: skip
+    path = out / "settings.json"
+    if path.is_file():
+        recorded = json.loads(path.read_text())
+        differ = [f"{k} {recorded.get(k)} -> {v}" for k, v in settings.items() if recorded.get(k) != v]
+        if differ:
+            sys.exit(
+                f"{out} was made with other settings ({'; '.join(differ)}): its cells would be reused; "
+                "use another --out"
+            )
+    else:
+        from aonet.fileio import atomic_write_json
+
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path, settings)
 
 
 def run_dir(out: Path, run: int) -> Path:
@@ -278,6 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     setup_logging()
     out = Path(args.out)
+    check_settings(out, args)
     data = out / "data"
     t0 = time.monotonic()
     counts = (args.train_shapes, args.val_shapes, args.test_shapes)

@@ -77,3 +77,15 @@ def test_difference_table_with_one_run_says_the_interval_covers_shapes_only(tmp_
     attn = data["attn34 - none"]["iou"]
     assert attn["mean"] == pytest.approx(0.03) and attn["se_runs"] == 0.0
     assert data["run_sd"]["iou"]["df"] == 0 and "covers test shapes only" in lines[-1]
+
+
+def test_an_out_folder_made_with_other_settings_is_refused(tmp_path):
+    args = quality_cpu.parse_args(["--out", str(tmp_path), "--quick"])
+    quality_cpu.check_settings(tmp_path, args)
+    quality_cpu.check_settings(
+        tmp_path, quality_cpu.parse_args(["--out", str(tmp_path), "--quick", "--runs", "3"])
+    )
+    with pytest.raises(SystemExit, match=r"other settings \(steps 100 -> 1000\).*another --out"):
+        quality_cpu.check_settings(
+            tmp_path, quality_cpu.parse_args(["--out", str(tmp_path), "--quick", "--steps", "1000"])
+        )
