@@ -25,7 +25,7 @@ What it does (every stage resumes if --out is reused: finished cells are kept in
 
 Why several runs: with one run per variant an interval over test shapes says nothing about training-run
 variance, and that is as large as the variant differences. Two trainings of `none` at the former setting
-(constant lr 1e-3, 1,400 steps, bf16, same seed; training is not bit-reproducible) scored 0.418 and 0.452 mean
+(constant lr 1e-3, 1,400 steps, same seed; bf16 autocast, not bit-reproducible here) scored 0.418 and 0.452 mean
 IoU, +0.034 [+0.027, +0.042] over shapes alone; at this setting (cosine decay, 1,000 steps, fp32) seeds 0, 1
 and 2 scored 0.428, 0.448 and 0.453 (BENCHMARKS.md "Quality"). The decay did not remove that spread (sd of a
 run's mean IoU 0.013), so --runs K measures it and the interval widens by it. Why 20 test shapes per category
