@@ -126,7 +126,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="evaluation folder B (or its per_shape.csv); several runs: comma-joined",
     )
     p.add_argument(
-        "--resamples", type=positive_int, default=10_000, help="bootstrap and permutation draws (10000)"
+        "--resamples",
+        type=positive_int,
+        default=10_000,
+        help="bootstrap and permutation draws (10000; one folder a side only: runs use a t interval)",
     )
     p.add_argument("--seed", type=non_negative_int, default=0)
     p.add_argument("--json", metavar="FILE", help="also write the result as JSON")
