@@ -18,10 +18,11 @@ What it does (every stage resumes if --out is reused: finished cells are kept in
      + 1 upsampling step) and scores it (`aonet.evaluate`). Run r lives in --out/run<r>/ (the layout of
      `aonet experiment`); runs go one after the other, so a stopped benchmark leaves whole runs;
   3. retrieval (with run 0's encoder) and oracle write their meshes into run0/ and are scored the same way;
-  4. writes --out/quality.md and quality.json: per-variant tables (mean over runs, each run's value) and the
-     differences a - b (each trained variant against `none`, `none` against `retrieval`, `oracle` against
-     `none`) with 95% intervals over test shapes and training runs together (`aonet.compare.difference_over_runs`:
-     the shapes are shared, so shape difficulty cancels; the run spread is pooled over the trained variants).
+  4. writes --out/quality.md and quality.json: the differences a - b (each trained variant against `none`,
+     `none` against `retrieval`, `oracle` against `none`) with 95% intervals over test shapes and training runs
+     together (`aonet.compare.difference_over_runs`: the shapes are shared, so shape difficulty cancels; the run
+     spread is pooled over the trained variants), and per-variant tables (the mean over runs with a 95% interval
+     of the same kind, each run's value).
 
 Why several runs: with one run per variant an interval over test shapes says nothing about training-run
 variance, and that is as large as the variant differences. Two trainings of `none` at the former setting
@@ -198,6 +199,8 @@ def paired_table(
     """Markdown lines and data of the differences a - b over the same test shapes and over training runs
     (`aonet.compare.difference_over_runs`, the run spread pooled over the trained variants)."""
 
+    import numpy as np
+
     from aonet.compare import difference_over_runs, pooled_run_sd, run_matrix, run_means
 
     pairs = [(v, "none") for v in variants if v not in (*BASELINES, "none")]
@@ -236,6 +239,16 @@ def paired_table(
             f"| {a} − {b} | " + " | ".join(cells_md) + f" | {iou.runs_a} / {iou.runs_b} | {iou.n} | "
             f"{iou.se_shapes:.4f} / {iou.se_runs:.4f} |"
         )
+    data["variants"] = {
+        v: {
+            m: difference_over_runs(
+                values[v, m], np.zeros_like(values[v, m][:1]), strata, run_sd=spread[m][0],
+                run_df=spread[m][1], fixed=(v in BASELINES, True), confidence=confidence,
+            ).as_dict()
+            for m, _, _ in METRICS
+        }
+        for v in variants
+    }  # fmt: skip
     sd, df = spread["iou"]
     lines += [
         "",
@@ -248,6 +261,24 @@ def paired_table(
         "standard errors of the IoU difference from shapes and from runs.",
     ]  # fmt: skip
     return lines, data
+
+
+def interval_table(paired: dict[str, Any]) -> list[str]:
+    """Markdown lines: every variant's mean (over its runs of a run's mean of category means) with a 95% interval
+    over test shapes and training runs, from `paired_table`'s data."""
+    lines = [
+        "| variant | " + " | ".join(f"{label} [95%]" for _, label, _ in METRICS) + " | runs |",
+        "|" + "|".join(["---"] + ["---:"] * (len(METRICS) + 1)) + "|",
+    ]
+    for v, results in paired["variants"].items():
+        cells = [f"{r['mean']:.3f} [{r['ci'][0]:.3f}, {r['ci'][1]:.3f}]" for r in results.values()]
+        lines.append(f"| {v} | " + " | ".join(cells) + f" | {results['iou']['runs_a']} |")
+    lines += [
+        "",
+        "Interval: t over test shapes and, for a trained variant, training runs (the pooled run spread / sqrt(runs), "
+        "as in the differences); a baseline is one result, its interval covers test shapes only.",
+    ]
+    return lines
 
 
 def variant_tables(cells: dict[str, list[dict[str, Any]]], synsets: list[str]) -> list[str]:
@@ -351,6 +382,8 @@ def main(argv: list[str] | None = None) -> int:
         *paired_lines,
         "",
         "## Per variant",
+        "",
+        *interval_table(paired),
         "",
         *variant_tables(cells, synsets),
         "",

@@ -68,6 +68,21 @@ def test_difference_table_recovers_known_shifts_and_pools_runs_over_trained_vari
     assert any(line.startswith("| attn34 − none |") for line in lines)
     assert "2 degrees of freedom" in lines[-1]
 
+    # a variant's own mean: shape part (stratified, by hand) plus the pooled run spread / sqrt(runs)
+    own = data["variants"]["attn34"]["iou"]
+    per_shape = np.mean([[r["iou"] for r in rows] for rows in values["attn34"]], axis=0)
+    synsets = np.array([r["synset"] for r in values["attn34"][0]])
+    se_shapes = np.sqrt(sum(per_shape[synsets == s].var(ddof=1) / 4 for s in SYNSETS)) / 3
+    assert own["mean"] == pytest.approx(np.mean(means["attn34"]))
+    assert own["se_shapes"] == pytest.approx(se_shapes)
+    assert own["se_runs"] == pytest.approx(data["run_sd"]["iou"]["sd"] / np.sqrt(2))
+    assert own["ci"][0] < own["mean"] < own["ci"][1]
+    baseline = data["variants"]["retrieval"]["iou"]
+    assert baseline["se_runs"] == 0.0 and baseline["mean"] == pytest.approx(means["retrieval"][0])
+    table = quality_cpu.interval_table(data)
+    row = next(line for line in table if line.startswith("| attn34 |"))
+    assert f"{own['mean']:.3f} [{own['ci'][0]:.3f}, {own['ci'][1]:.3f}]" in row and row.endswith("| 2 |")
+
 
 def test_difference_table_with_one_run_says_the_interval_covers_shapes_only(tmp_path):
     base = np.linspace(0.2, 0.8, 12)
