@@ -33,18 +33,16 @@ run's mean IoU 0.013), so --runs K measures it and the interval widens by it. Wh
 (260): the shape part of the standard error of a paired difference is 0.0057 at 260 shapes (0.0041 at 520), small
 beside the run part, 0.013 sqrt(2 / K); the time goes to runs instead.
 
-What it can separate: with the default 2 runs per variant (run spread pooled over the four trained variants: 4
-degrees of freedom) the 95% interval's half-width is about 0.036 mean IoU, so a true difference of about 0.04-0.05
-shows with its interval above 0, a true 0.02 only about 1 time in 8. A half-width under 0.02 needs about 6 runs
-per variant (--runs 6: ~8 h on these cores); 80% power at a true 0.02 about 11 runs with 40 test shapes per
-category (~16 h): far beyond the 3 h budget on 2 cores.
+What it can separate: the default run (2 runs per variant) measured a run spread of sd 0.0048 over 4 degrees of
+freedom, a 95% half-width of 0.013 for a variant difference: a true 0.02 would show about 9 times in 10 at that
+spread. Three earlier seeds gave sd 0.013 (half-width ~0.036, a true 0.02 showing ~1 time in 8), so how likely a
+0.02 shows is not settled; --runs 3 measures the spread better.
 
-Budget (default, 2 cores; the run prints what each cell took; estimated from measured parts, BENCHMARKS.md
-"Quality", not measured as a whole): data ~3 min; per run: none / attn12 / attn34 ~16 min each (1,000 steps
-at ~0.76 s, a validation, 260 meshes and scores ~3 min), xattn ~23 min (~1.12 s a step); retrieval ~3 min,
-oracle ~7 min: about 2.6 h for the six variants. `--quick` (30 / 4 / 10 shapes per category, none and attn34, 2
-runs of 100 steps each, retrieval, oracle) checks the pipeline end to end; its models see 100 steps, so its
-numbers are not a result.
+Budget (default, 2 cores, measured, BENCHMARKS.md "Quality"): 2.83 h in all; data 3.5 min; per run: none /
+attn12 / attn34 16-22 min each (1,000 steps at ~0.76 s, a validation, 260 meshes and scores ~3 min), xattn
+23-25 min (~1.12 s a step); retrieval 1.5 min, oracle 5.4 min. `--quick` (30 / 4 / 10 shapes per category,
+none and attn34, 2 runs of 100 steps each, retrieval, oracle) checks the pipeline end to end; its models see 100
+steps, so its numbers are not a result.
 
 Usage:
     python benchmarks/quality_cpu.py --out /tmp/aonet_quality [--quick] [--variants retrieval,oracle,none,...]
