@@ -195,7 +195,8 @@ def paired_table(
     out: Path, variants: list[str], runs: int, confidence: float = 0.95
 ) -> tuple[list[str], dict[str, Any]]:
     """Markdown lines and data of the differences a - b over the same test shapes and over training runs
-    (`aonet.compare.difference_over_runs`, the run spread pooled over the trained variants)."""
+    (`aonet.compare.difference_over_runs`, the run spread pooled over the trained variants); data["variants"]
+    holds each variant's own mean with an interval of the same kind (its difference from 0; `interval_table`)."""
 
     import numpy as np
 
