@@ -221,14 +221,20 @@ def paired_table(
     ]
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]
     data: dict[str, Any] = {"run_sd": {m: {"sd": sd, "df": df} for m, (sd, df) in spread.items()}}
-    for a, b in pairs:
-        results = {
+
+    def over_runs(a: str, b: str | None) -> dict[str, Any]:
+        """Per metric, a - b (b None: a - 0, a's own mean) over shapes and runs; baselines have no run term."""
+        return {
             m: difference_over_runs(
-                values[a, m], values[b, m], strata, run_sd=spread[m][0], run_df=spread[m][1],
-                fixed=(a in BASELINES, b in BASELINES), confidence=confidence,
+                values[a, m], np.zeros_like(values[a, m][:1]) if b is None else values[b, m], strata,
+                run_sd=spread[m][0], run_df=spread[m][1], fixed=(a in BASELINES, b is None or b in BASELINES),
+                confidence=confidence,
             )
             for m, _, _ in METRICS
         }  # fmt: skip
+
+    for a, b in pairs:
+        results = over_runs(a, b)
         data[f"{a} - {b}"] = {m: r.as_dict() for m, r in results.items()}
         cells_md = [
             f"{r.mean:+.3f} [{r.ci[0]:+.3f}, {r.ci[1]:+.3f}] ({r.p_value:.2g})" for r in results.values()
@@ -238,16 +244,7 @@ def paired_table(
             f"| {a} − {b} | " + " | ".join(cells_md) + f" | {iou.runs_a} / {iou.runs_b} | {iou.n} | "
             f"{iou.se_shapes:.4f} / {iou.se_runs:.4f} |"
         )
-    data["variants"] = {
-        v: {
-            m: difference_over_runs(
-                values[v, m], np.zeros_like(values[v, m][:1]), strata, run_sd=spread[m][0],
-                run_df=spread[m][1], fixed=(v in BASELINES, True), confidence=confidence,
-            ).as_dict()
-            for m, _, _ in METRICS
-        }
-        for v in variants
-    }  # fmt: skip
+    data["variants"] = {v: {m: r.as_dict() for m, r in over_runs(v, None).items()} for v in variants}
     sd, df = spread["iou"]
     lines += [
         "",
