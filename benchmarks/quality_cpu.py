@@ -38,7 +38,7 @@ freedom, a 95% half-width of 0.013 for a variant difference: a true 0.02 would s
 spread. Three earlier seeds gave sd 0.013 (half-width ~0.036, a true 0.02 showing ~1 time in 8), so how likely a
 0.02 shows is not settled; --runs 3 measures the spread better.
 
-Budget (default, 2 cores, measured, BENCHMARKS.md "Quality"): 2.83 h in all; data 3.5 min; per run: none /
+Budget (default, 2 idle cores, measured, BENCHMARKS.md "Quality"): 2.83 h in all; data 3.5 min; per run: none /
 attn12 / attn34 16-22 min each (1,000 steps at ~0.76 s, a validation, 260 meshes and scores ~3 min), xattn
 23-25 min (~1.12 s a step); retrieval 1.5 min, oracle 5.4 min. `--quick` (30 / 4 / 10 shapes per category,
 none and attn34, 2 runs of 100 steps each, retrieval, oracle) checks the pipeline end to end; its models see 100
